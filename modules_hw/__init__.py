@@ -1,0 +1,1 @@
+"""modules_hw package."""

@@ -1,0 +1,1 @@
+"""robotd subcommands: one module per command, each with register(subparsers)."""
