@@ -18,9 +18,10 @@ simulated backend (``sim_backend``) and the daemon's own backends
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -82,8 +83,13 @@ class Backend(ABC):
     name: ClassVar[str] = "abstract"
 
     @abstractmethod
-    def configure(self, design: Design) -> None:
-        """Prepare for ``design`` (build the sim, map joints to CAN nodes, ...). Actuators stay idle."""
+    def configure(self, design: Design, transports: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+        """Prepare for ``design`` (build the sim, map joints to CAN nodes, ...). Actuators stay idle.
+
+        ``transports`` maps a module uid to the ``transport`` object of its
+        descriptor (e.g. ``{"can": {"bus": "can0", "node_ids": [3, 4, 5]}}``);
+        backends that need no addresses (sim, fake) ignore it.
+        """
 
     @abstractmethod
     def activate(self) -> None:
