@@ -26,11 +26,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from modules_hw.design import Design
+from modules_hw.errors import RobotdError
 
 __all__ = ["BackendFault", "JointCommand", "ImuReading", "Feedback", "Backend"]
 
 
-class BackendFault(RuntimeError):
+class BackendFault(RobotdError, RuntimeError):
     """A fault of the hardware or simulation: stale feedback, axis error, bus off, ..."""
 
 

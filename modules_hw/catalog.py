@@ -18,6 +18,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
+from modules_hw.errors import RobotdError
+
 __all__ = [
     "Actuator",
     "Joint",
@@ -34,7 +36,7 @@ __all__ = [
 ]
 
 
-class UnknownModuleType(KeyError):
+class UnknownModuleType(RobotdError, KeyError):
     """A module type name that the catalog does not define."""
 
     def __init__(self, name: str, known: tuple[str, ...]) -> None:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from modules_hw.catalog import DEFAULT_CATALOG, Catalog, UnknownModuleType
+from modules_hw.errors import RobotdError
 
 __all__ = [
     "DesignError",
@@ -36,7 +37,7 @@ __all__ = [
 EMPTY_LETTER = "n"
 
 
-class DesignError(ValueError):
+class DesignError(RobotdError, ValueError):
     """A design graph that is malformed or violates the catalog."""
 
 

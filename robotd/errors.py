@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from modules_hw.errors import RobotdError
 
-class RobotdError(Exception):
-    """Base of every error the CLI reports as a one-line message (exit 2)."""
+__all__ = ["RobotdError", "ConfigError", "BackendError"]
 
 
 class ConfigError(RobotdError):
@@ -13,7 +13,3 @@ class ConfigError(RobotdError):
 
 class BackendError(RobotdError):
     """A backend failed to configure, activate, read or write."""
-
-
-class CheckpointError(RobotdError):
-    """A checkpoint that is corrupt, incomplete or does not fit the design."""

@@ -19,6 +19,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from modules_hw.errors import RobotdError
+
 __all__ = [
     "MessageError",
     "Goal",
@@ -35,7 +37,7 @@ MAX_MESSAGE_BYTES = 4096
 """Payloads larger than this are rejected before parsing."""
 
 
-class MessageError(ValueError):
+class MessageError(RobotdError, ValueError):
     """A malformed or out-of-range message."""
 
 
