@@ -1,0 +1,219 @@
+"""The modular graph neural network: one set of networks per module type.
+
+Per module type there is an input function, one message function per port,
+an LSTM-style update cell (its hidden state reset at every forward pass)
+followed by an MLP, and an output function giving a Gaussian (mean and a
+soft-clamped log-variance). Each of ``n_int`` propagation steps sends a
+message out of every port; a module's incoming messages are concatenated
+in its port order, zeros for an empty port, so a module can tell where it
+sits. All modules of a type share weights; the parameter count does not
+depend on the designs. The forward pass is vectorised per module type with
+the gather indices of :class:`policy.graph.GraphBatch` (no loop over
+modules or samples). The same class is the dynamics model's core and the
+policy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from modules_hw.catalog import Catalog
+from policy.graph import GraphBatch
+
+__all__ = ["GNNConfig", "ModularGNN", "TypeNet", "soft_clamp", "mlp", "Outputs", "loop_forward"]
+
+Outputs = dict[str, tuple[Tensor, Tensor]]
+"""Per module type: (mean [n_t, out_dim], log-variance [n_t, out_dim])."""
+
+
+@dataclass(frozen=True)
+class GNNConfig:
+    """Sizes of the modular GNN (defaults: the paper's model, PAPER_FACTS.md)."""
+
+    internal: int = 100
+    """Width of a module's internal state."""
+    message: int = 50
+    """Width of one message (one per port)."""
+    lstm_hidden: int = 50
+    """Hidden size of the LSTM-style update cell."""
+    hidden: int = 350
+    """Width of the hidden layers of the input, update and output MLPs (350 model, 250 policy)."""
+    mlp_layers: int = 2
+    """Number of hidden layers in each of those MLPs."""
+    n_int: int = 2
+    """Internal propagation steps per forward pass."""
+    logvar_min: float = -10.0
+    """Soft lower bound of the output log-variance."""
+    logvar_max: float = 0.5
+    """Soft upper bound of the output log-variance."""
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> GNNConfig:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown GNN config fields {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**dict(data))
+
+    @classmethod
+    def policy(cls) -> GNNConfig:
+        """The paper's policy sizes (hidden 250)."""
+        return cls(hidden=250)
+
+
+def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
+    """``layers`` hidden ReLU layers of width ``hidden``, then a linear layer."""
+    mods: list[nn.Module] = []
+    width = n_in
+    for _ in range(layers):
+        mods += [nn.Linear(width, hidden), nn.ReLU()]
+        width = hidden
+    mods.append(nn.Linear(width, n_out))
+    return nn.Sequential(*mods)
+
+
+def soft_clamp(x: Tensor, lo: float, hi: float) -> Tensor:
+    """Smoothly clamp to [lo, hi] (softplus on both sides, gradient never zero)."""
+    x = hi - F.softplus(hi - x)
+    return lo + F.softplus(x - lo)
+
+
+class TypeNet(nn.Module):
+    """The networks of one module type."""
+
+    def __init__(self, in_dim: int, out_dim: int, num_ports: int, cfg: GNNConfig) -> None:
+        super().__init__()
+        self.num_ports = num_ports
+        self.out_dim = out_dim
+        self.inp = mlp(in_dim, cfg.internal, cfg.hidden, cfg.mlp_layers)
+        # One linear message function per port, stored as one [P * M] layer.
+        self.msg = nn.Linear(cfg.internal, num_ports * cfg.message)
+        self.cell = nn.Linear(num_ports * cfg.message + cfg.internal + cfg.lstm_hidden, 4 * cfg.lstm_hidden)
+        self.update = mlp(cfg.lstm_hidden, cfg.internal, cfg.hidden, cfg.mlp_layers)
+        self.out: nn.Sequential | None = mlp(cfg.internal, 2 * out_dim, cfg.hidden, cfg.mlp_layers) if out_dim > 0 else None
+
+    def messages(self, x: Tensor) -> Tensor:
+        """Outgoing messages [n, P * M] (port p's message in columns p*M:(p+1)*M)."""
+        return torch.tanh(self.msg(x))
+
+    def step(self, x: Tensor, incoming: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """One LSTM-style update: (new internal state, h, c)."""
+        gates = self.cell(torch.cat([incoming, x, h], dim=-1))
+        i, f, g, o = gates.chunk(4, dim=-1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return self.update(h), h, c
+
+
+class ModularGNN(nn.Module):
+    """Modular GNN over a :class:`GraphBatch`; see the module docstring.
+
+    ``in_dims``/``out_dims`` give the per-module input and output widths per
+    type name (an output width of 0 is allowed: that type only relays
+    messages, e.g. the body in the policy).
+    """
+
+    def __init__(
+        self,
+        catalog: Catalog,
+        in_dims: Mapping[str, int],
+        out_dims: Mapping[str, int],
+        config: GNNConfig | None = None,
+    ) -> None:
+        super().__init__()
+        self.catalog = catalog
+        self.config = config or GNNConfig()
+        self.in_dims = {t: int(in_dims[t]) for t in catalog.names}
+        self.out_dims = {t: int(out_dims[t]) for t in catalog.names}
+        self.nets = nn.ModuleDict(
+            {t.name: TypeNet(self.in_dims[t.name], self.out_dims[t.name], t.num_ports, self.config)
+             for t in catalog.types}
+        )
+
+    def net(self, type_name: str) -> TypeNet:
+        """The networks of one module type."""
+        net = self.nets[type_name]
+        assert isinstance(net, TypeNet)
+        return net
+
+    def forward(self, graph: GraphBatch, inputs: Mapping[str, Tensor]) -> Outputs:
+        """Per-type inputs [n_t, in_dim] -> per-type (mean, log-variance) [n_t, out_dim]."""
+        cfg = self.config
+        present = [t for t in self.catalog.names if graph.num_modules[t] > 0]
+        ref = inputs[present[0]]
+        x = {t: self.net(t).inp(inputs[t]) for t in present}
+        h = {t: ref.new_zeros(graph.num_modules[t], cfg.lstm_hidden) for t in present}
+        c = dict(h)
+        zero_slot = ref.new_zeros(1, cfg.message)
+        for _ in range(cfg.n_int):
+            msgs = [self.net(t).messages(x[t]).reshape(-1, cfg.message) for t in present]
+            slots = torch.cat(msgs + [zero_slot])
+            for t in present:
+                incoming = slots.index_select(0, graph.incoming_src[t])
+                incoming = incoming.reshape(graph.num_modules[t], graph.num_ports[t] * cfg.message)
+                x[t], h[t], c[t] = self.net(t).step(x[t], incoming, h[t], c[t])
+        return self._outputs(graph, x, ref)
+
+    def _outputs(self, graph: GraphBatch, x: Mapping[str, Tensor], ref: Tensor) -> Outputs:
+        out: Outputs = {}
+        cfg = self.config
+        for t in self.catalog.names:
+            net = self.net(t)
+            if net.out is None or t not in x:
+                empty = ref.new_zeros(graph.num_modules[t], self.out_dims[t])
+                out[t] = (empty, empty)
+                continue
+            mean, raw = net.out(x[t]).chunk(2, dim=-1)
+            out[t] = (mean, soft_clamp(raw, cfg.logvar_min, cfg.logvar_max))
+        return out
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def loop_forward(gnn: ModularGNN, design: Any, inputs: list[Tensor]) -> list[tuple[Tensor, Tensor]]:
+    """The same network evaluated module by module (the straightforward way).
+
+    ``inputs`` holds one [N, in_dim] tensor per module in design order. Used
+    as the reference in tests and the baseline in ``bench/gnn_throughput.py``.
+    """
+    cfg = gnn.config
+    nets = [gnn.net(m.type) for m in design.modules]
+    neighbours: list[dict[int, tuple[int, int]]] = [{} for _ in design.modules]
+    for parent, child, port in design.edges():
+        neighbours[parent][port - 1] = (child, 0)
+        neighbours[child][0] = (parent, port - 1)
+    x = [net.inp(v) for net, v in zip(nets, inputs, strict=True)]
+    n = inputs[0].shape[0]
+    h = [inputs[0].new_zeros(n, cfg.lstm_hidden) for _ in nets]
+    c = list(h)
+    for _ in range(cfg.n_int):
+        msgs = [net.messages(xi) for net, xi in zip(nets, x, strict=True)]
+        for i, net in enumerate(nets):
+            parts = []
+            for p in range(net.num_ports):
+                if p in neighbours[i]:
+                    j, q = neighbours[i][p]
+                    parts.append(msgs[j][:, q * cfg.message : (q + 1) * cfg.message])
+                else:
+                    parts.append(inputs[0].new_zeros(n, cfg.message))
+            incoming = torch.cat(parts, dim=-1) if parts else inputs[0].new_zeros(n, 0)
+            x[i], h[i], c[i] = net.step(x[i], incoming, h[i], c[i])
+    outs = []
+    for net, xi in zip(nets, x, strict=True):
+        if net.out is None:
+            empty = xi.new_zeros(n, 0)
+            outs.append((empty, empty))
+            continue
+        mean, raw = net.out(xi).chunk(2, dim=-1)
+        outs.append((mean, soft_clamp(raw, cfg.logvar_min, cfg.logvar_max)))
+    return outs

@@ -1,0 +1,158 @@
+"""The modular GNN and its graph batches."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+import torch
+
+from modules_hw.catalog import DEFAULT_CATALOG as CAT
+from modules_hw.design import TRAINING_DESIGNS, Design, ModuleNode, all_designs
+from policy.gnn import GNNConfig, ModularGNN, loop_forward
+from policy.graph import GraphBatch
+from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_out_dims
+
+SMALL = GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32, mlp_layers=1)
+
+
+def _model(cfg: GNNConfig = SMALL, seed: int = 0) -> ModularGNN:
+    torch.manual_seed(seed)
+    return ModularGNN(CAT, model_in_dims(CAT), model_out_dims(CAT), cfg)
+
+
+def _flat_inputs(batch: GraphBatch, dims: dict[str, int], n: int, seed: int = 1) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    return [torch.randn(n, batch.flat_dim(g, dims), generator=gen) for g in range(len(batch.groups))]
+
+
+def test_shapes_for_all_144_designs() -> None:
+    designs = [Design.from_name(n) for n in all_designs()]
+    assert len(designs) == 144
+    batch = GraphBatch.from_designs(designs, [2] * len(designs))
+    gnn = _model()
+    ind, outd = model_in_dims(CAT), model_out_dims(CAT)
+    out = gnn(batch, batch.pack(_flat_inputs(batch, ind, 2), ind))
+    for t in CAT.names:
+        mean, logvar = out[t]
+        assert mean.shape == logvar.shape == (batch.num_modules[t], outd[t])
+        assert torch.isfinite(mean).all()
+        assert (logvar >= SMALL.logvar_min - 1e-4).all() and (logvar <= SMALL.logvar_max + 1e-4).all()
+    flat_means = batch.unpack({t: out[t][0] for t in CAT.names}, outd)
+    for (design, count), m in zip(batch.groups, flat_means, strict=True):
+        assert m.shape == (count, sum(outd[x.type] for x in design.modules))
+
+
+def test_policy_body_has_no_outputs() -> None:
+    torch.manual_seed(0)
+    pol = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), SMALL)
+    batch = GraphBatch.from_designs([Design.from_name("lnwwnl")])
+    out = pol(batch, batch.pack(_flat_inputs(batch, policy_in_dims(CAT), 1), policy_in_dims(CAT)))
+    assert out["body"][0].shape == (1, 0)
+    assert out["leg"][0].shape == (2, 6) and out["wheel"][0].shape == (2, 4)
+
+
+def test_vectorised_forward_matches_module_loop_on_mixed_batch() -> None:
+    gnn = _model()
+    names = ["llllll", "wnwwnw", "lwllwl", "lnwwnl", "llllll"]
+    designs = [Design.from_name(n) for n in names]
+    batch = GraphBatch.from_designs(designs, [3, 2, 4, 1, 2])
+    ind, outd = model_in_dims(CAT), model_out_dims(CAT)
+    flat = [torch.randn(c, batch.flat_dim(g, ind)) for g, (_, c) in enumerate(batch.groups)]
+    out = gnn(batch, batch.pack(flat, ind))
+    means = batch.unpack({t: out[t][0] for t in CAT.names}, outd)
+    for (design, _), x, m in zip(batch.groups, flat, means, strict=True):
+        widths = [ind[mod.type] for mod in design.modules]
+        per_module = list(torch.split(x, widths, dim=-1))
+        ref = torch.cat([mu for mu, _ in loop_forward(gnn, design, per_module)], dim=-1)
+        torch.testing.assert_close(m, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_parameters_shared_and_independent_of_designs() -> None:
+    gnn = ModularGNN(CAT, model_in_dims(CAT), model_out_dims(CAT))
+    count = gnn.num_parameters()
+    assert {k.split(".")[1] for k, _ in gnn.named_parameters()} == set(CAT.names)
+    # Running on other designs creates nothing new.
+    for names in (["llllll"], list(TRAINING_DESIGNS), ["wnwwnw", "lwllwl"]):
+        batch = GraphBatch.from_designs([Design.from_name(n) for n in names])
+        ind = model_in_dims(CAT)
+        gnn(batch, batch.pack(_flat_inputs(batch, ind, 1), ind))
+        assert gnn.num_parameters() == count
+    assert 1_000_000 < count < 2_500_000
+
+
+def test_modules_of_a_type_share_weights() -> None:
+    """Identical legs with identical neighbourhoods give identical outputs."""
+    gnn = _model()
+    batch = GraphBatch.from_designs([Design.from_name("llllll")])
+    ind = model_in_dims(CAT)
+    inputs = {"body": torch.randn(1, ind["body"]), "leg": torch.randn(1, ind["leg"]).repeat(6, 1),
+              "wheel": torch.zeros(0, ind["wheel"])}
+    out = gnn(batch, inputs)
+    # All legs see the same body message but on different body ports, and the
+    # body sends a different message out of each port: outputs differ...
+    assert not torch.allclose(out["leg"][0][0], out["leg"][0][1])
+    # ...while the leg weights are one set: perturbing a leg weight changes every leg.
+    with torch.no_grad():
+        gnn.nets["leg"].out[-1].bias += 1.0
+    out2 = gnn(batch, inputs)
+    torch.testing.assert_close(out2["leg"][0] - out["leg"][0], torch.ones(6, 6))
+
+
+def test_moving_a_module_to_another_port_changes_outputs() -> None:
+    gnn = _model()
+    ind = model_in_dims(CAT)
+    gen = torch.Generator().manual_seed(3)
+    body, leg, wheel = (torch.randn(1, ind[t], generator=gen) for t in ("body", "leg", "wheel"))
+
+    def run(name: str) -> torch.Tensor:
+        design = Design.from_name(name)
+        batch = GraphBatch.from_designs([design])
+        per = {"body": body, "leg": leg.repeat(batch.num_modules["leg"], 1),
+               "wheel": wheel.repeat(batch.num_modules["wheel"], 1)}
+        return gnn(batch, per)["body"][0]
+
+    # Same module multiset (one leg, five wheels), leg moved from port 1 to port 2.
+    assert not torch.allclose(run("lwwwww"), run("wlwwww"), atol=1e-4)
+
+
+def test_listing_order_does_not_change_outputs() -> None:
+    gnn = _model()
+    mods = [ModuleNode("body", "body"), ModuleNode("a", "leg", "body", 1), ModuleNode("b", "wheel", "body", 2),
+            ModuleNode("c", "leg", "body", 4), ModuleNode("d", "wheel", "body", 6)]
+    shuffled = mods[:]
+    random.Random(0).shuffle(shuffled)
+    ind = model_in_dims(CAT)
+    gen = torch.Generator().manual_seed(5)
+    per_uid = {m.uid: torch.randn(1, ind[m.type], generator=gen) for m in mods}
+    results = []
+    for listing in (mods, shuffled):
+        design = Design.from_modules(listing)
+        batch = GraphBatch.from_designs([design])
+        flat = torch.cat([per_uid[m.uid] for m in design.modules], dim=-1)
+        out = gnn(batch, batch.pack([flat], ind))
+        means = batch.unpack({t: out[t][0] for t in CAT.names}, model_out_dims(CAT))[0]
+        widths = [model_out_dims(CAT)[m.type] for m in design.modules]
+        split = dict(zip([m.uid for m in design.modules], torch.split(means, widths, dim=-1), strict=True))
+        results.append(split)
+    for uid in per_uid:
+        torch.testing.assert_close(results[0][uid], results[1][uid])
+
+
+def test_graph_batch_is_cached_and_pack_round_trips() -> None:
+    designs = [Design.from_name(n) for n in TRAINING_DESIGNS]
+    a = GraphBatch.from_designs(designs, [5] * 12)
+    assert GraphBatch.from_designs(designs, [5] * 12) is a
+    ind = model_in_dims(CAT)
+    flat = _flat_inputs(a, ind, 5)
+    back = a.unpack(a.pack(flat, ind), ind)
+    for x, y in zip(flat, back, strict=True):
+        assert torch.equal(x, y)
+    assert a.num_graphs == 60
+
+
+def test_bad_batches_are_refused() -> None:
+    with pytest.raises(ValueError, match="at least one design"):
+        GraphBatch.from_designs([])
+    with pytest.raises(ValueError, match="one non-negative count"):
+        GraphBatch.from_designs([Design.from_name("llllll")], [1, 2])
