@@ -18,7 +18,17 @@ way (or moving more wrongly than standing still would be).
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Protocol
+
 import numpy as np
+
+from modules_hw.design import Design
+from policy.goals import DEFAULT_LIMITS, GoalLimits, test_goal_velocities
 
 __all__ = [
     "METRIC_WEIGHTS",
@@ -80,3 +90,115 @@ def velocity_matching(
     """Mean V of one run: body states ``[N, >=6]`` under a constant goal velocity ``[3]``."""
     desired = np.asarray(goal_velocity, dtype=float) * window * dt
     return float(np.mean(window_scores(window_displacements(base_states, window), desired)))
+
+
+# -- the evaluation runner ------------------------------------------------------------
+
+
+class Controller(Protocol):
+    """What the runner drives a design with: per-module states + goal velocity -> actions."""
+
+    def __call__(self, module_states: Sequence[np.ndarray], goal_velocity: np.ndarray) -> np.ndarray:
+        """Normalised velocity set points u in [-1, 1], one per joint (``Design.joint_names()`` order)."""
+        ...
+
+
+ControllerFactory = Callable[[Design], Controller]
+"""Builds a controller for one design; must be picklable when ``workers > 1``."""
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """The metric of one design: per test goal and the mean."""
+
+    design: str
+    """The design's label (6-letter name)."""
+    per_goal: tuple[float, ...]
+    """V per test goal, in ``TEST_GOAL_NAMES`` order."""
+    flipped: int
+    """Number of test runs in which the robot flipped."""
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.per_goal))
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """How designs are evaluated."""
+
+    windows: int = 4
+    """10-step metric windows per test goal."""
+    limits: GoalLimits = DEFAULT_LIMITS
+    """Goal limits (test goals at 75% of them)."""
+    latency: bool = True
+    """Apply each action one step late, as in training (the policy sees the previous observation)."""
+    seed: int = 0
+    """Reset seed of the first test goal (+1 per goal)."""
+
+
+def evaluate_design(design: Design, controller: Controller, settings: EvalSettings) -> DesignResult:
+    """Run the six test goals on ``design`` in PyBullet and score each."""
+    from sim_backend.env import ModularEnv
+
+    scores: list[float] = []
+    flips = 0
+    goals = test_goal_velocities(settings.limits)
+    with ModularEnv(design) as env:
+        for k, goal in enumerate(goals):
+            states = env.reset(seed=settings.seed + k)
+            observed = states
+            base = [env.base_state()]
+            flipped = False
+            for _ in range(settings.windows * WINDOW):
+                result = env.step(controller(observed, goal))
+                # with latency the next action is computed from the state before this step
+                observed = states if settings.latency else result.states
+                states = result.states
+                base.append(env.base_state())
+                flipped = flipped or result.terminated
+            flips += int(flipped)
+            scores.append(velocity_matching(np.array(base), goal, env.dt))
+    return DesignResult(design.label(), tuple(scores), flips)
+
+
+def _evaluate_one(name: str, factory: ControllerFactory, settings: EvalSettings) -> DesignResult:
+    import torch
+
+    torch.set_num_threads(1)
+    design = Design.from_name(name)
+    return evaluate_design(design, factory(design), settings)
+
+
+def evaluate_designs(
+    names: Sequence[str],
+    factory: ControllerFactory,
+    settings: EvalSettings = EvalSettings(),
+    workers: int = 1,
+    progress: bool = True,
+) -> list[DesignResult]:
+    """Evaluate every design (in order); ``workers > 1`` runs designs in spawned processes."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(names), desc="eval", unit="design", disable=not progress)
+    results: list[DesignResult] = []
+    try:
+        if workers <= 1:
+            for n in names:
+                results.append(_evaluate_one(n, factory, settings))
+                bar.update()
+            return results
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_evaluate_one, n, factory, settings) for n in names]
+            for fut in futures:
+                results.append(fut.result())
+                bar.update()
+        return results
+    finally:
+        bar.close()
+
+
+def default_workers(requested: int) -> int:
+    """``requested`` workers, or all cores for 0."""
+    return requested if requested > 0 else max(1, os.cpu_count() or 1)

@@ -1,0 +1,153 @@
+"""Behaviour cloning of the GNN policy on trajectory-optimisation data.
+
+Pairs are (observation at t, action at t+1): the policy sees the previous
+control step's observation (PAPER_FACTS.md). Labels per joint: the
+executed velocity set point u in [-1, 1] and the feed-forward torque
+label = applied torque / effort (zero labels masked). Loss: Gaussian NLL
+of both, the torque term weighted (0.25). Measurement noise is added to
+the inputs of every batch. Every step uses all designs at once, one
+vectorised forward pass over a GraphBatch of all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from modules_hw.design import Design
+from policy.gnn import ModularGNN
+from policy.goals import DEFAULT_LIMITS, GoalLimits, velocity_to_displacement
+from policy.mbrl_config import BCConfig
+from policy.policy_net import PolicyLayout, noise_std, policy_forward
+from policy.trajdata import TrajData
+
+__all__ = ["BCData", "bc_pairs", "gaussian_nll", "BCResult", "train_bc"]
+
+
+@dataclass(frozen=True)
+class BCData:
+    """One design's behaviour-cloning pairs as tensors."""
+
+    design: Design
+    inputs: Tensor
+    """[M, in_dim] flat policy inputs (observation at t), noise-free."""
+    u: Tensor
+    """[M, J] velocity set point labels (action at t+1)."""
+    tau: Tensor
+    """[M, J] torque labels (torque / effort) of step t+1."""
+    tau_mask: Tensor
+    """[M, J] 1 where the torque label is non-zero."""
+    noise: Tensor
+    """[in_dim] measurement-noise std per input column."""
+
+    def __len__(self) -> int:
+        return int(self.inputs.shape[0])
+
+
+def bc_pairs(traj: TrajData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS) -> BCData:
+    """All valid (observation t, action t+1) pairs of one design's runs."""
+    layout = PolicyLayout.of(traj.design)
+    n_steps = traj.actions.shape[1]
+    obs = traj.states[:, : n_steps - 1]
+    goal = np.broadcast_to(velocity_to_displacement(traj.goals, limits)[:, None, :], (*obs.shape[:2], 3))
+    keep = traj.valid[:, 1:n_steps].reshape(-1)
+    effort = traj.effort()
+    inputs = layout.inputs(obs, goal).reshape(-1, layout.in_dim)[keep]
+    u = traj.actions[:, 1:n_steps].reshape(-1, traj.design.num_joints)[keep]
+    tau = (traj.torques[:, 1:n_steps] / effort).reshape(-1, traj.design.num_joints)[keep]
+    std = noise_std(traj.design, cfg.noise_rpy, cfg.noise_ang_vel, cfg.noise_joint_angle, cfg.noise_joint_vel)
+    f = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
+    return BCData(traj.design, f(inputs), f(np.clip(u, -1, 1)), f(np.clip(tau, -1, 1)), f(tau != 0), f(std))
+
+
+def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor) -> Tensor:
+    """Elementwise Gaussian negative log-likelihood (without the constant)."""
+    return 0.5 * (logvar + (target - mean).square() * torch.exp(-logvar))
+
+
+def _loss(out: tuple[Tensor, Tensor], layout: PolicyLayout, u: Tensor, tau: Tensor, mask: Tensor,
+          torque_weight: float) -> Tensor:
+    mean, logvar = out
+    uc, tc = torch.from_numpy(layout.u_cols), torch.from_numpy(layout.tau_cols)
+    nll_u = gaussian_nll(mean[:, uc], logvar[:, uc], u).mean()
+    nll_tau = (gaussian_nll(mean[:, tc], logvar[:, tc], tau) * mask).sum() / mask.sum().clamp(min=1.0)
+    return nll_u + torque_weight * nll_tau
+
+
+@dataclass(frozen=True)
+class BCResult:
+    """Training figures of one behaviour-cloning stage."""
+
+    train_loss: float
+    """Mean loss over the last 10% of steps."""
+    val_loss: float
+    """Loss on held-out pairs (noise-free), NaN when there are none."""
+    val_u_mse: float
+    """Mean squared error of the velocity set points on held-out pairs."""
+    pairs: int
+    """Training pairs over all designs."""
+
+
+def _split(data: BCData, frac: float, gen: torch.Generator) -> tuple[BCData, BCData]:
+    perm = torch.randperm(len(data), generator=gen)
+    n_val = int(len(data) * frac)
+    pick = lambda idx: BCData(data.design, data.inputs[idx], data.u[idx], data.tau[idx],  # noqa: E731
+                              data.tau_mask[idx], data.noise)
+    return pick(perm[n_val:]), pick(perm[:n_val])
+
+
+def evaluate_bc(net: ModularGNN, data: Sequence[BCData], torque_weight: float) -> tuple[float, float]:
+    """(mean loss, mean squared error of u) over ``data`` without noise."""
+    data = [d for d in data if len(d)]
+    if not data:
+        return float("nan"), float("nan")
+    with torch.no_grad():
+        outs = policy_forward(net, [d.design for d in data], [d.inputs for d in data])
+        losses, mses = [], []
+        for d, o in zip(data, outs, strict=True):
+            layout = PolicyLayout.of(d.design)
+            losses.append(float(_loss(o, layout, d.u, d.tau, d.tau_mask, torque_weight)))
+            mses.append(float((o[0][:, torch.from_numpy(layout.u_cols)].clamp(-1, 1) - d.u).square().mean()))
+    return float(np.mean(losses)), float(np.mean(mses))
+
+
+def train_bc(
+    net: ModularGNN, data: Sequence[BCData], cfg: BCConfig, seed: int = 0, progress: bool = True,
+    val_fraction: float = 0.1,
+) -> BCResult:
+    """Train ``net`` in place (warm start) on all designs' pairs; every step samples every design."""
+    from tqdm import trange
+
+    gen = torch.Generator().manual_seed(seed)
+    splits = [_split(d, val_fraction, gen) for d in data if len(d) > 1]
+    train = [s[0] for s in splits]
+    val = [s[1] for s in splits]
+    if not train:
+        raise ValueError("behaviour cloning needs at least one design with two or more pairs")
+    designs = [d.design for d in train]
+    layouts_ = [PolicyLayout.of(d) for d in designs]
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    tail: list[float] = []
+    bar = trange(cfg.steps, desc="bc", disable=not progress)
+    for step in bar:
+        idx = [torch.randint(len(d), (cfg.batch_per_design,), generator=gen) for d in train]
+        inputs = [d.inputs[i] + torch.randn(len(i), d.inputs.shape[1], generator=gen) * d.noise
+                  for d, i in zip(train, idx, strict=True)]
+        outs = policy_forward(net, designs, inputs)
+        loss = torch.stack([
+            _loss(o, lay, d.u[i], d.tau[i], d.tau_mask[i], cfg.torque_weight)
+            for o, lay, d, i in zip(outs, layouts_, train, idx, strict=True)
+        ]).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step >= cfg.steps * 0.9:
+            tail.append(float(loss))
+        if step % 50 == 0:
+            bar.set_postfix(loss=f"{float(loss):.3f}")
+    val_loss, val_mse = evaluate_bc(net, val, cfg.torque_weight)
+    return BCResult(float(np.mean(tail)) if tail else float("nan"), val_loss, val_mse, sum(len(d) for d in train))

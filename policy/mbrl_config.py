@@ -1,0 +1,232 @@
+"""Configuration of the MBRL training run (``robotd train --config FILE``).
+
+A TOML file with top-level keys of :class:`MBRLConfig` and one table per
+section (``[collect]``, ``[model]``, ``[trajopt]``, ``[bc]``, ``[eval]``).
+Every key is optional (defaults are the paper's numbers where it gives
+them); unknown keys are errors, so a typo never goes unnoticed.
+``configs/paper.toml`` holds the paper's sizes, ``configs/cpu.toml`` a run
+that fits about an hour on two CPU cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from modules_hw.design import DesignError, design_set
+from modules_hw.errors import RobotdError
+
+__all__ = [
+    "TrainConfigError",
+    "CollectConfig",
+    "ModelConfig",
+    "TrajOptConfig",
+    "BCConfig",
+    "EvalConfig",
+    "MBRLConfig",
+    "load_config",
+    "config_to_dict",
+]
+
+
+class TrainConfigError(RobotdError, ValueError):
+    """A training configuration that is missing, malformed or inconsistent."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Random-action data collection (PAPER_FACTS.md: smooth random actions)."""
+
+    rollouts_per_joint: int = 300
+    """Rollouts per actuated joint of each design."""
+    steps: int = 100
+    """Control steps per rollout."""
+    workers: int = 0
+    """Worker processes (0: all cores)."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The learned dynamics model and its training schedule."""
+
+    hidden: int = 350
+    """Hidden layer width of the GNN's MLPs."""
+    internal: int = 100
+    """Internal (node state) width."""
+    message: int = 50
+    """Message width."""
+    lstm_hidden: int = 50
+    """Hidden width of the LSTM-style update cell."""
+    n_int: int = 2
+    """Internal propagation steps per forward pass."""
+    first_steps: int = 10000
+    """Gradient steps of the first fit (random data)."""
+    refit_steps: int = 1000
+    """Gradient steps of each later refit."""
+    lr: float = 1e-3
+    """Adam learning rate of the first fit."""
+    refit_lr_factor: float = 0.25
+    """Learning rate factor of refits (the paper: lr / 4)."""
+    weight_decay: float = 1e-4
+    """Adam weight decay."""
+    batch_per_design: int = 500
+    """Sequences per design per step."""
+    new_data_fraction: float = 0.1
+    """Fraction of each refit batch drawn from the newest iteration's data."""
+    max_seq_len: int = 9
+    """Longest predicted sequence of the curriculum."""
+    seq_len_every: int = 1000
+    """Steps per +1 of predicted sequence length."""
+    designs_start: int = 6
+    """Designs per step at the start of the designs curriculum."""
+    designs_every: int = 1500
+    """Steps per +1 design per step."""
+
+
+@dataclass(frozen=True)
+class TrajOptConfig:
+    """MPC with box-DDP on the model, executed in simulation."""
+
+    runs_per_design: int = 100
+    """MPC runs (one goal each) per design and iteration."""
+    horizon: int = 20
+    """Planning horizon T (states)."""
+    execute: int = 10
+    """Steps executed per solve before replanning."""
+    replans: int = 4
+    """Solves per run (run length = replans x execute)."""
+    iters_first: int = 12
+    """DDP iterations of a run's first solve."""
+    iters_after: int = 9
+    """DDP iterations of each later solve."""
+    resample_fraction: float = 0.5
+    """From iteration 2 on: fraction of runs starting from an earlier TrajOpt state."""
+    start_joint_noise: float = 0.15
+    """Std of the joint-angle noise added to resampled start states [rad]."""
+    workers: int = 0
+    """Worker processes for the simulations and solves (0: all cores)."""
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Behaviour cloning of the GNN policy on the latest TrajOpt data."""
+
+    hidden: int = 250
+    """Hidden layer width of the policy's MLPs."""
+    internal: int = 100
+    """Internal (node state) width."""
+    message: int = 50
+    """Message width."""
+    lstm_hidden: int = 50
+    """Hidden width of the LSTM-style update cell."""
+    n_int: int = 2
+    """Internal propagation steps."""
+    steps: int = 7000
+    """Gradient steps per iteration (warm-started from the previous policy)."""
+    lr: float = 3e-3
+    """Adam learning rate."""
+    weight_decay: float = 1e-4
+    """Adam weight decay."""
+    batch_per_design: int = 500
+    """Samples per design per step (all designs every step)."""
+    torque_weight: float = 0.25
+    """Weight of the feed-forward torque NLL."""
+    noise_rpy: float = 2e-3
+    """Measurement noise std on roll and pitch [rad]."""
+    noise_ang_vel: float = 5e-3
+    """Measurement noise std on angular velocity [rad/s]."""
+    noise_joint_angle: float = 2e-5
+    """Measurement noise std on joint angles [rad]."""
+    noise_joint_vel: float = 5e-2
+    """Measurement noise std on joint velocities [rad/s]."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation with the velocity-matching metric in PyBullet."""
+
+    designs: str = "train"
+    """Designs evaluated after every iteration (train, transfer, all or names)."""
+    final_designs: str = "all"
+    """Designs evaluated for the shipped checkpoint."""
+    windows: int = 4
+    """10-step metric windows per test goal."""
+    workers: int = 0
+    """Worker processes (0: all cores)."""
+
+
+@dataclass(frozen=True)
+class MBRLConfig:
+    """The whole run: random data, then iterations of model -> TrajOpt -> BC."""
+
+    designs: tuple[str, ...] = ()
+    """Training designs (6-letter names); empty means the paper's 12."""
+    iterations: int = 3
+    """Outer iterations."""
+    seed: int = 0
+    """Seed of every random choice in the run."""
+    threads: int = 2
+    """torch threads in the main process."""
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        if not self.designs:
+            object.__setattr__(self, "designs", tuple(design_set("train")))
+        if self.iterations < 1:
+            raise TrainConfigError("iterations must be at least 1")
+        if self.trajopt.execute > self.trajopt.horizon:
+            raise TrainConfigError("trajopt.execute must not exceed trajopt.horizon")
+
+
+T = TypeVar("T")
+
+
+def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise TrainConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(fields)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        default = getattr(cls(), name)
+        if dataclasses.is_dataclass(default):
+            if not isinstance(value, dict):
+                raise TrainConfigError(f"{where}: [{name}] must be a table")
+            kwargs[name] = _build(type(default), value, f"{where} [{name}]")
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value) if isinstance(value, list) else tuple(design_set(str(value)))
+        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            kwargs[name] = float(value)
+        elif type(value) is not type(default):
+            raise TrainConfigError(f"{where}: {name} must be a {type(default).__name__}, got {value!r}")
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def load_config(path: Path) -> MBRLConfig:
+    """Read and validate a training config; raise TrainConfigError naming the problem."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise TrainConfigError(f"config file {path} does not exist; see configs/cpu.toml") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise TrainConfigError(f"config file {path} is not valid TOML: {exc}") from None
+    try:
+        return _build(MBRLConfig, data, str(path))
+    except DesignError as exc:
+        raise TrainConfigError(f"{path}: {exc}") from None
+
+
+def config_to_dict(config: MBRLConfig) -> dict[str, Any]:
+    """JSON-able form (stored in the run directory and the checkpoint manifest)."""
+    out = dataclasses.asdict(config)
+    out["designs"] = list(config.designs)
+    return out

@@ -1,0 +1,94 @@
+"""The evaluation runner in real PyBullet with scripted controllers, and its reports."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from modules_hw.design import Design
+from policy import eval_report
+from policy.evaluate import DesignResult, EvalSettings, evaluate_design, evaluate_designs
+
+SETTINGS = EvalSettings(windows=2)
+
+
+def _zero(design: Design):  # type: ignore[no-untyped-def]
+    return lambda states, goal: np.zeros(design.num_joints)
+
+
+@dataclass(frozen=True)
+class ZeroFactory:
+    def __call__(self, design: Design):  # type: ignore[no-untyped-def]
+        return _zero(design)
+
+
+def _drive_mask(design: Design) -> np.ndarray:
+    joints = [j for m in design.modules for j in design.catalog[m.type].joints]
+    return np.array([j.continuous for j in joints], dtype=float)
+
+
+def _yaw_per_drive(design: Design) -> float:
+    """Sign of the yaw rate that driving every continuous joint forward produces (measured)."""
+    from sim_backend.env import ModularEnv
+
+    with ModularEnv(design) as env:
+        env.reset(seed=0)
+        yaw0 = env.base_state()[5]
+        for _ in range(10):
+            env.step(0.4 * _drive_mask(design))
+        return float(np.sign(env.base_state()[5] - yaw0))
+
+
+def test_standing_still_scores_zero_on_every_goal() -> None:
+    d = Design.from_name("wnwwnw")
+    r = evaluate_design(d, _zero(d), SETTINGS)
+    assert len(r.per_goal) == 6
+    assert np.all(np.abs(r.per_goal) < 0.02)
+    assert r.flipped == 0
+
+
+def test_turning_controller_scores_on_yaw_goals_only() -> None:
+    d = Design.from_name("wnwwnw")
+    sign = _yaw_per_drive(d)
+    assert sign != 0
+    mask = _drive_mask(d)
+
+    def turn(states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+        return sign * np.sign(goal[2]) * 0.5 * mask
+
+    r = evaluate_design(d, turn, SETTINGS)
+    per = dict(zip(["+x", "+y", "+yaw", "-x", "-y", "-yaw"], r.per_goal, strict=True))
+    assert per["+yaw"] > 0.2 and per["-yaw"] > 0.2
+    # on x / y goals it does nothing (goal wz = 0 -> zero command)
+    assert abs(per["+x"]) < 0.05 and abs(per["-y"]) < 0.05
+    # the same controller with its sign flipped turns the wrong way: negative
+    wrong = evaluate_design(d, lambda s, g: -turn(s, g), SETTINGS)
+    assert wrong.per_goal[2] < 0 and wrong.per_goal[5] < 0
+
+
+def test_workers_give_the_same_results_and_reports(tmp_path: Path) -> None:
+    names = ["wnwwnw", "wnwwnl"]
+    serial = evaluate_designs(names, ZeroFactory(), SETTINGS, workers=1, progress=False)
+    parallel = evaluate_designs(names, ZeroFactory(), SETTINGS, workers=2, progress=False)
+    assert [r.design for r in parallel] == names
+    np.testing.assert_allclose([r.per_goal for r in serial], [r.per_goal for r in parallel], atol=1e-9)
+    paths = eval_report.write_all(serial, tmp_path)
+    assert paths["png"].read_bytes()[:4] == b"\x89PNG"
+    assert "| train | 1 |" in paths["md"].read_text() and "| transfer | 1 |" in paths["md"].read_text()
+    rows = paths["csv"].read_text().splitlines()
+    assert rows[0].startswith("design,set,mean,+x") and len(rows) == 3
+
+
+def test_set_means_split_training_and_transfer() -> None:
+    results = [DesignResult("llllll", (0.5,) * 6, 0), DesignResult("wnwwnw", (0.7,) * 6, 0),
+               DesignResult("lllllw", (0.1,) * 6, 1)]
+    means = eval_report.set_means(results)
+    assert means["train"] == pytest.approx(0.6)
+    assert means["transfer"] == pytest.approx(0.1)
+    js = eval_report.to_json(results)
+    assert js["min_transfer"] == pytest.approx(0.1)
+    json.dumps(js)
