@@ -273,14 +273,25 @@ def _source(config: TeleopConfig, stop: threading.Event) -> tuple[DeviceSource |
     return DeviceSource(config.device, clock.now, config.device_poll_s), clock
 
 
-def run_teleop(config: TeleopConfig, stop: threading.Event | None = None, sink: Sink | None = None) -> TeleopStats:
+def run_teleop(
+    config: TeleopConfig,
+    stop: threading.Event | None = None,
+    sink: Sink | None = None,
+    device_source: DeviceSource | None = None,
+) -> TeleopStats:
     """Run teleop until ``stop`` is set (or the replayed file ends); returns what was published.
 
     ``sink`` replaces the Zenoh publisher (e.g. a function feeding a daemon in
     the same process, or :class:`~robotd.teleop.publisher.JsonLinesSink`).
+    ``device_source`` replaces the evdev device source (its clock must be
+    ``time.monotonic``), e.g. one built with other ``lister``/``opener``.
     """
     stop = stop or threading.Event()
-    source, clock = _source(config, stop)
+    if device_source is not None:
+        source: DeviceSource | ReplaySource = device_source
+        clock: Clock = RealClock(stop)
+    else:
+        source, clock = _source(config, stop)
     recorder = Recorder(config.record) if config.record else None
     period = 1.0 / config.rate
     try:
