@@ -1,0 +1,308 @@
+"""Random-rollout collection: the paper's smooth random actions on every design.
+
+Actions: knots every 10 control steps drawn from N(0, 0.75) per joint, a
+natural cubic spline between them, clipped to [-1, 1]. Each design gets
+``rollouts_per_joint x num_joints`` rollouts of T = 100 steps, run in
+worker processes (each keeps its envs between tasks). Every rollout has
+its own seed derived from (seed, design, rollout index), so the data do not
+depend on the number of workers or on scheduling.
+
+On-disk format (version 1): one uncompressed ``<out>/<design>.npz`` per
+design, read with ``np.load(path)`` (no pickle):
+
+==========  ===================  ==================================================
+array       shape / dtype        content
+==========  ===================  ==================================================
+states      [N, T+1, S] float32  flat module states (design.modules order, catalog
+                                 layout; ``meta.modules[i].slice`` splits them)
+actions     [N, T, A] float32    actions u in [-1, 1], ``meta.joint_names`` order
+torques     [N, T, A] float32    applied joint torques [Nm] after each step
+valid       [N, T] bool          step t ended upright; False from the step a
+                                 rollout flipped on (its later states repeat the
+                                 flipped state, torques are zero)
+meta        0-d str              JSON: format, version, design (name), design_tree,
+                                 modules (uid, type, slice, fields), joint_names,
+                                 vmax, effort, dt, seed, T, start_noise, catalog, sim
+==========  ===================  ==================================================
+
+``load_rollouts(path)`` returns a :class:`Rollouts` with the arrays, the
+Design and helpers to split flat states into module states.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import zlib
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from modules_hw.design import Design
+from sim_backend.env import ModularEnv, SimConfig, state_slices
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "RolloutFormatError",
+    "Rollouts",
+    "smooth_random_actions",
+    "rollout",
+    "collect",
+    "load_rollouts",
+    "design_file",
+]
+
+FORMAT = "robotd-rollouts"
+FORMAT_VERSION = 1
+CHUNK = 10
+"""Rollouts per worker task."""
+
+
+class RolloutFormatError(ValueError):
+    """A rollout file that is not in the expected format or version."""
+
+
+def smooth_random_actions(
+    rng: np.random.Generator, num_joints: int, T: int = 100, knot_every: int = 10, std: float = 0.75
+) -> np.ndarray:
+    """[T, num_joints] actions: N(0, std) knots every ``knot_every`` steps, natural cubic spline, clipped."""
+    n_knots = -(-T // knot_every) + 1
+    knots = rng.normal(0.0, std, size=(n_knots, num_joints))
+    t = np.arange(T) / knot_every
+    return np.clip(_natural_spline(knots, t), -1.0, 1.0)
+
+
+def _natural_spline(y: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Natural cubic spline through y[k] at k = 0, 1, ..., evaluated at t (unit knot spacing)."""
+    n = len(y) - 1
+    m = np.zeros_like(y)
+    if n >= 2:
+        a = 4.0 * np.eye(n - 1) + np.eye(n - 1, k=1) + np.eye(n - 1, k=-1)
+        m[1:-1] = np.linalg.solve(a, 6.0 * (y[2:] - 2.0 * y[1:-1] + y[:-2]))
+    i = np.minimum(t.astype(int), n - 1)
+    s = (t - i)[:, None]
+    r = 1.0 - s
+    return np.asarray(r * y[i] + s * y[i + 1] + ((r**3 - r) * m[i] + (s**3 - s) * m[i + 1]) / 6.0)
+
+
+def _rollout_rng(seed: int, label: str, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(label.encode()), index]))
+
+
+def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100) -> tuple[np.ndarray, ...]:
+    """One random rollout: (states [T+1, S], actions [T, A], torques [T, A], valid [T])."""
+    env.reset(seed=int(rng.integers(2**31)))
+    actions = smooth_random_actions(rng, env.num_joints, T)
+    states = np.empty((T + 1, env.state_dim))
+    torques = np.zeros((T, env.num_joints))
+    valid = np.zeros(T, dtype=bool)
+    states[0] = env.flat_state()
+    for t in range(T):
+        result = env.step(actions[t])
+        states[t + 1] = env.flat_state()
+        torques[t] = result.info["torque"]
+        if result.terminated:
+            states[t + 2 :] = states[t + 1]
+            break
+        valid[t] = True
+    return states, actions, torques, valid
+
+
+# -- worker processes ---------------------------------------------------------------
+
+_ENVS: dict[str, ModularEnv] = {}
+
+
+@dataclass(frozen=True)
+class _Task:
+    design_json: str
+    label: str
+    start: int
+    stop: int
+    seed: int
+    T: int
+    start_noise: bool
+
+
+def _run_task(task: _Task) -> tuple[_Task, tuple[np.ndarray, ...]]:
+    env = _ENVS.get(task.design_json)
+    if env is None:
+        env = _ENVS[task.design_json] = ModularEnv(Design.from_json(task.design_json), start_noise=task.start_noise)
+    parts = [rollout(env, _rollout_rng(task.seed, task.label, i), task.T) for i in range(task.start, task.stop)]
+    arrays = tuple(np.stack([p[k] for p in parts]) for k in range(4))
+    return task, tuple(a if a.dtype == bool else a.astype(np.float32) for a in arrays)
+
+
+def design_file(out_dir: Path, design: Design) -> Path:
+    """Where a design's rollouts are stored."""
+    stem = design.name if design.is_standard else f"design-{zlib.crc32(design.to_json().encode()):08x}"
+    return Path(out_dir) / f"{stem}.npz"
+
+
+def _as_design(d: str | Design) -> Design:
+    return d if isinstance(d, Design) else Design.parse(d)
+
+
+def collect(
+    designs: Sequence[str | Design],
+    rollouts_per_joint: int,
+    out_dir: str | Path,
+    workers: int | None = None,
+    seed: int = 0,
+    T: int = 100,
+    show_progress: bool = True,
+    start_noise: bool = True,
+) -> list[Path]:
+    """Collect ``rollouts_per_joint x num_joints`` random rollouts per design; return the files written.
+
+    ``workers``: processes (default all cores; 1 runs in this process).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = [_as_design(d) for d in designs]
+    tasks = [
+        _Task(d.to_json(), d.label(), s, min(s + CHUNK, n), seed, T, start_noise)
+        for d in ds
+        for n in [rollouts_per_joint * d.num_joints]
+        for s in range(0, n, CHUNK)
+    ]
+    pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints, T) for d in ds}
+    written: list[Path] = []
+    nproc = workers or os.cpu_count() or 1
+    with tqdm(total=sum(t.stop - t.start for t in tasks), unit="rollout", disable=not show_progress) as bar:
+        for task, arrays in _results(tasks, nproc):
+            done = pending[task.design_json].add(task.start, arrays)
+            bar.update(task.stop - task.start)
+            if done:
+                p = pending.pop(task.design_json)
+                written.append(p.save(design_file(out, p.design), _meta(p.design, seed, T, start_noise)))
+                bar.set_postfix_str(p.design.label()[:20])
+    return written
+
+
+def _results(tasks: list[_Task], workers: int) -> Iterator[tuple[_Task, tuple[np.ndarray, ...]]]:
+    if workers <= 1:
+        try:
+            yield from map(_run_task, tasks)
+        finally:
+            _close_envs()
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(min(workers, len(tasks)) or 1) as pool:
+        yield from pool.imap_unordered(_run_task, tasks)
+
+
+def _close_envs() -> None:
+    for env in _ENVS.values():
+        env.close()
+    _ENVS.clear()
+
+
+class _Pending:
+    """A design's rollouts as they come back from the workers."""
+
+    def __init__(self, design: Design, n: int, T: int) -> None:
+        s = sum(design.catalog[m.type].state_dim for m in design.modules)
+        a = design.num_joints
+        self.design, self.n, self.filled = design, n, 0
+        self.arrays = [
+            np.zeros((n, T + 1, s), np.float32), np.zeros((n, T, a), np.float32),
+            np.zeros((n, T, a), np.float32), np.zeros((n, T), bool),
+        ]
+
+    def add(self, start: int, arrays: tuple[np.ndarray, ...]) -> bool:
+        for dst, src in zip(self.arrays, arrays, strict=True):
+            dst[start : start + len(src)] = src
+        self.filled += len(arrays[0])
+        return self.filled >= self.n
+
+    def save(self, path: Path, meta: dict[str, Any]) -> Path:
+        tmp = path.with_suffix(".npz.tmp")
+        states, actions, torques, valid = self.arrays
+        with open(tmp, "wb") as fh:
+            np.savez(fh, states=states, actions=actions, torques=torques, valid=valid, meta=np.array(json.dumps(meta)))
+        os.replace(tmp, path)
+        return path
+
+
+def _meta(design: Design, seed: int, T: int, start_noise: bool) -> dict[str, Any]:
+    slices, cfg = state_slices(design), SimConfig()
+    joints = [j for m in design.modules for j in design.catalog[m.type].joints]
+    return {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "design": design.label(),
+        "design_tree": design.to_tree(),
+        "modules": [
+            {"uid": m.uid, "type": m.type, "slice": [s.start, s.stop], "fields": list(design.catalog[m.type].state_fields)}
+            for m, s in zip(design.modules, slices, strict=True)
+        ],
+        "joint_names": design.joint_names(),
+        "vmax": [j.vmax for j in joints],
+        "effort": [j.effort for j in joints],
+        "dt": cfg.physics_dt * cfg.substeps,
+        "seed": seed,
+        "T": T,
+        "start_noise": start_noise,
+        "catalog": design.catalog.to_json(),
+        "sim": asdict(SimConfig()),
+    }
+
+
+# -- reading ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Rollouts:
+    """A design's random rollouts as loaded from disk (see the module docstring)."""
+
+    states: np.ndarray
+    """[N, T+1, S] flat module states."""
+    actions: np.ndarray
+    """[N, T, A] actions in [-1, 1]."""
+    torques: np.ndarray
+    """[N, T, A] applied joint torques [Nm]."""
+    valid: np.ndarray
+    """[N, T] step t ended upright."""
+    design: Design
+    """The design the data come from."""
+    meta: dict[str, Any]
+    """The decoded ``meta`` JSON."""
+
+    @property
+    def slices(self) -> list[slice]:
+        """Per-module slices of the flat state, design.modules order."""
+        return [slice(*m["slice"]) for m in self.meta["modules"]]
+
+    @property
+    def dt(self) -> float:
+        return float(self.meta["dt"])
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    def module_states(self, flat: np.ndarray | None = None) -> list[np.ndarray]:
+        """Split flat states (default: all of ``states``) into per-module arrays along the last axis."""
+        arr = self.states if flat is None else flat
+        return [arr[..., s] for s in self.slices]
+
+
+def load_rollouts(path: str | Path) -> Rollouts:
+    """Load one design's rollouts (``np.load``, no pickle); checks the format and version."""
+    with np.load(Path(path), allow_pickle=False) as data:
+        if "meta" not in data.files:
+            raise RolloutFormatError(f"{path}: no 'meta' entry; not a rollout file written by robotd collect")
+        meta = json.loads(str(data["meta"]))
+        if meta.get("format") != FORMAT or meta.get("version") != FORMAT_VERSION:
+            raise RolloutFormatError(
+                f"{path}: format {meta.get('format')!r} version {meta.get('version')!r}; this code reads "
+                f"{FORMAT!r} version {FORMAT_VERSION}: collect the data again with robotd collect"
+            )
+        arrays = {k: data[k] for k in ("states", "actions", "torques", "valid")}
+    return Rollouts(design=Design.from_json(meta["design_tree"]), meta=meta, **arrays)

@@ -1,0 +1,215 @@
+"""Real PyBullet: every design builds and stands, signs follow the catalog's axes, runs are reproducible."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from modules_hw.design import Design, all_designs
+from sim_backend.env import ModularEnv, SimError
+from sim_backend.urdf import UrdfError, design_urdf, design_urdf_path, module_links
+
+
+def _run(env: ModularEnv, action: np.ndarray, steps: int) -> None:
+    for _ in range(steps):
+        env.step(action)
+
+
+def test_every_design_settles_upright_at_a_plausible_height() -> None:
+    names = all_designs()
+    assert len(names) == 144
+    heights = []
+    for name in names:
+        with ModularEnv(Design.from_name(name)) as env:
+            base = env.reset(seed=0)[0]
+            q, _, _ = env.joint_state()
+            assert not env.flipped, name
+            assert 0.12 < base[2] < 0.35, (name, base[2])
+            assert abs(base[3]) < 0.4 and abs(base[4]) < 0.4, (name, base[3:5])
+            assert np.all(np.isfinite(env.flat_state())), name
+            assert env.flat_state().shape == (env.state_dim,)
+            heights.append(base[2])
+    # legs stand taller than wheels: the spread shows the geometry differs per design
+    assert max(heights) - min(heights) > 0.03
+
+
+def test_urdf_masses_match_the_catalog() -> None:
+    design = Design.from_name("lnwwnl")
+    expected = 0.0
+    for m in design.modules:
+        mtype = design.catalog[m.type]
+        expected += mtype.mass + sum(j.actuator.mass for j in mtype.joints) + mtype.geometry.get("wheel_mass", 0.0)
+    with ModularEnv(design) as env:
+        c, b = env.client, env.body_id
+        total = sum(p.getDynamicsInfo(b, i, physicsClientId=c)[0] for i in range(-1, p.getNumJoints(b, physicsClientId=c)))
+        assert total == pytest.approx(expected, rel=1e-6)
+        chassis_inertia = p.getDynamicsInfo(b, -1, physicsClientId=c)[2]
+        assert min(chassis_inertia) > 0  # a valid tensor (PyBullet zeroes invalid ones)
+    assert design_urdf(design) == design_urdf(Design.from_name("lnwwnl"))
+    assert design_urdf_path(design).read_text() == design_urdf(design)
+
+
+def test_a_module_type_without_template_is_a_clear_error() -> None:
+    from dataclasses import replace
+
+    from modules_hw.catalog import LEG
+
+    with pytest.raises(UrdfError, match="no simulation template"):
+        module_links(replace(LEG, name="tentacle", letter="t"))
+
+
+def _wheel_plan(design: Design, heading: float) -> tuple[dict[str, float], dict[str, float]]:
+    """Steer angle and drive sign per wheel so that every wheel rolls along ``heading`` (body frame).
+
+    A wheel rolls along its module +x rotated by the steer angle; module +x
+    is at the port's mount yaw. Positive drive moves it along that direction.
+    """
+    body = design.catalog[design.root.type]
+    steer, drive = {}, {}
+    for m in design.modules[1:]:
+        joints = {j.name: j for j in design.catalog[m.type].joints}
+        if "drive" not in joints:
+            continue
+        yaw = body.ports[m.port - 1].yaw  # type: ignore[operator]
+        s = math.remainder(heading - yaw, math.pi)  # roll along +-heading
+        assert joints["steer"].lower - 1e-9 <= s <= joints["steer"].upper + 1e-9
+        steer[f"{m.uid}.steer"] = s
+        drive[f"{m.uid}.drive"] = math.copysign(1.0, math.cos(yaw + s - heading))
+    return steer, drive
+
+
+def _drive_along(env: ModularEnv, heading: float, seconds: float) -> np.ndarray:
+    steer, drive = _wheel_plan(env.design, heading)
+    names = env.joint_names
+    start = env.base_state()
+    for t in range(int(seconds / env.dt)):
+        q = env.joint_state()[0]
+        u = np.zeros(env.num_joints)
+        for i, n in enumerate(names):
+            if n in steer:
+                u[i] = np.clip(4.0 * (steer[n] - q[i]), -1, 1)
+            elif n in drive and t * env.dt > 1.0:  # steer first, then roll
+                u[i] = drive[n]
+        env.step(u)
+    return env.base_state() - start
+
+
+@pytest.mark.parametrize("heading", [0.0, math.pi])
+def test_driving_the_car_moves_the_body_the_way_its_wheels_point(heading: float) -> None:
+    # Sideways is not tested: wnwwnw's front (and rear) wheels collide when steered toward each other.
+    with ModularEnv(Design.from_name("wnwwnw")) as env:
+        env.reset(seed=0)
+        delta = _drive_along(env, heading, 3.0)
+    along = delta[0] * math.cos(heading)
+    assert along > 0.3, delta[:6]
+    assert abs(delta[1]) < 0.15 * along, delta[:6]
+    assert abs(math.remainder(delta[5], 2 * math.pi)) < 0.15, delta[:6]
+
+
+def test_all_drives_positive_at_steer_zero_turn_the_car_clockwise() -> None:
+    design = Design.from_name("wnwwnw")
+    with ModularEnv(design) as env:
+        env.reset(seed=0)
+        u = np.array([1.0 if n.endswith(".drive") else 0.0 for n in env.joint_names])
+        _run(env, u, 24)
+        base = env.base_state()
+        gyro = env.body_gyro()
+    wheel = design.catalog["wheel"]
+    port = design.catalog["body"].ports[0]
+    # each wheel centre sits arm_out outside its port; rolling at vmax tangentially (module +x is clockwise)
+    r = math.hypot(*port.xyz[:2]) + wheel.geometry["arm_out"]
+    expected = -wheel.joint("drive").vmax * wheel.geometry["radius"] / r
+    assert base[11] == pytest.approx(expected, rel=0.25)
+    assert gyro[2] == pytest.approx(base[11], abs=1e-6)
+    assert math.hypot(base[0], base[1]) < 0.05
+
+
+def test_the_hexapod_stands_on_its_feet() -> None:
+    with ModularEnv(Design.from_name("llllll")) as env:
+        env.reset(seed=0)
+        _run(env, np.zeros(env.num_joints), 12)
+        c, b = env.client, env.body_id
+        assert env.base_state()[2] > 0.1
+        links = {p.getJointInfo(b, i, physicsClientId=c)[12].decode(): i for i in range(p.getNumJoints(b, physicsClientId=c))}
+        feet = {i for name, i in links.items() if name.endswith(".link2")}
+        contacts = p.getContactPoints(b, env.ground_id, physicsClientId=c)
+        assert {pt[3] for pt in contacts} == feet  # all six feet and nothing else touch the ground
+        low = {i: p.getAABB(b, i, physicsClientId=c)[0][2] for i in [-1, *links.values()]}
+        foot_low = max(low[i] for i in feet)
+        assert foot_low < 0.01
+        assert min(z for i, z in low.items() if i not in feet and z is not None) > foot_low + 0.05
+
+
+def _rollout(env: ModularEnv, seed: int, steps: int = 25) -> np.ndarray:
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = [env.flat_state()]
+    for _ in range(steps):
+        env.step(rng.uniform(-1, 1, env.num_joints))
+        out.append(env.flat_state())
+    return np.array(out)
+
+
+def test_same_seed_same_rollout_whatever_ran_before() -> None:
+    design = Design.from_name("lwllwl")
+    with ModularEnv(design, start_noise=True) as a, ModularEnv(design, start_noise=True) as b:
+        first = _rollout(a, 3)
+        other = _rollout(a, 4)
+        again = _rollout(a, 3)
+        fresh = _rollout(b, 3)
+    np.testing.assert_array_equal(first, again)
+    np.testing.assert_array_equal(first, fresh)
+    assert np.abs(first - other).max() > 1e-3  # start noise and actions differ per seed
+
+
+def test_start_noise_moves_the_joints_off_nominal() -> None:
+    with ModularEnv(Design.from_name("llllll"), start_noise=True) as env:
+        env.reset(seed=1)
+        q, dq, _ = env.joint_state()
+        nominal = np.array([j.nominal for m in env.design.modules for j in env.design.catalog[m.type].joints])
+    assert 0.05 < np.abs(q - nominal).max() < math.pi / 8 + 0.1
+    assert np.abs(dq).max() > 0.01
+
+
+def test_set_state_teleports_and_the_gyro_is_in_the_body_frame() -> None:
+    with ModularEnv(Design.from_name("wnwwnw")) as env:
+        states = env.reset(seed=0)
+        base = states[0].copy()
+        base[[0, 1, 2, 3, 5]] = [1.0, -2.0, 0.5, 0.5, 1.0]
+        base[9:12] = [0.0, 0.0, 1.0]
+        wheel = states[1].copy()
+        wheel[0] = 0.3
+        env.set_state([base, wheel, *states[2:]])
+        np.testing.assert_allclose(env.module_states()[0], base, atol=1e-9)
+        np.testing.assert_allclose(env.module_states()[1], wheel, atol=1e-9)
+        # world rate (0, 0, 1) seen from a body rolled by 0.5 rad
+        np.testing.assert_allclose(env.body_gyro(), [0.0, math.sin(0.5), math.cos(0.5)], atol=1e-6)
+
+
+def test_flipped_terminates_and_the_time_limit_truncates() -> None:
+    with ModularEnv(Design.from_name("wnwwnw"), time_limit=2) as env:
+        states = env.reset(seed=0)
+        first = env.step(np.zeros(env.num_joints))
+        assert not first.terminated and not first.truncated
+        assert first.info["torque"].shape == (env.num_joints,)
+        base = states[0].copy()
+        base[3] = 0.95 * math.pi
+        env.set_state([base, *states[1:]])
+        second = env.step(np.zeros(env.num_joints))
+        assert second.terminated and second.truncated
+
+
+def test_actions_are_clipped_and_checked() -> None:
+    with ModularEnv(Design.from_name("wnwwnw")) as env:
+        env.reset(seed=0)
+        u = np.array([0, 5.0, 0, 5.0, 0, 5.0, 0, 5.0])
+        _run(env, u, 6)
+        dq = env.joint_state()[1]
+        vmax = env.design.catalog["wheel"].joint("drive").vmax
+        assert np.all(dq[1::2] <= vmax * 1.05) and np.all(dq[1::2] > 0.5 * vmax)
+        with pytest.raises(SimError, match="8 entries"):
+            env.step(np.zeros(3))
+    assert env.dt == pytest.approx(1 / 12)
