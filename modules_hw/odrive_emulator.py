@@ -184,6 +184,10 @@ class EmulatedAxis:
             self.state = od.AxisState.IDLE
         self.vel_setpoint = self.torque_ff = 0.0
 
+    def fault(self, reason: od.AxisError) -> None:
+        """Emulate a drive fault (e.g. DRV_FAULT): error bit set, axis disarmed to IDLE."""
+        self._disarm(reason)
+
     def _disarm(self, reason: od.AxisError) -> None:
         self.error |= reason
         self.state = od.AxisState.IDLE

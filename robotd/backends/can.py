@@ -197,7 +197,7 @@ class CanBackend(Backend):
         imu_node = lay.imu[1] if lay.imu and lay.imu[0] == name else None
         cache = FeedbackCache(nodes, len(lay.node), imu_node, self._rx, self._log)
         self._caches[name] = cache
-        self._notifiers.append(can.Notifier(bus, [cache]))
+        self._notifiers.append(can.Notifier(bus, [cache], timeout=0.05))
 
     def _wait_for_feedback(self) -> None:
         deadline = time.monotonic() + self.config.startup_timeout_s
