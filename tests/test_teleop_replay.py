@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -273,3 +274,40 @@ def test_looks_like_gamepad() -> None:
         assert not looks_like_gamepad(keyboard) and not looks_like_gamepad(touchpad)
     finally:
         pad.close()
+
+
+def _dry_run(path: Path, *extra: str) -> list[dict[str, Any]]:
+    cmd = [sys.executable, "-m", "robotd.cli", "teleop", "--events", str(path), "--fast", "--dry-run", "--json", *extra]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    return [json.loads(line) for line in res.stdout.splitlines()]
+
+
+def test_goal_limits_from_a_checkpoint_manifest_and_flags(tmp_path: Path) -> None:
+    path = write_script(tmp_path / "drive.jsonl", drive_script())
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    limits = {"max_speed": 0.75, "max_yaw_rate": 0.75, "dt": 1 / 12, "horizon": 20.0}
+    (ckpt / "manifest.json").write_text(json.dumps({"goal_limits": limits}))
+    vx = [round(m["vx"], 4) for m in _dry_run(path, "--policy", str(ckpt))]
+    assert vx == [0.375] * 5 + [0.75] * 5 + [0.0]
+    vx = [round(m["vx"], 4) for m in _dry_run(path, "--max-speed", "0.2", "--rate", "10")]
+    assert vx == [0.1] * 2 + [0.2] * 3 + [0.0]  # 10 Hz ticks at +100 ... +500 ms
+    (ckpt / "manifest.json").write_text("{}")
+    res = subprocess.run([sys.executable, "-m", "robotd.cli", "teleop", "--events", str(path), "--dry-run",
+                          "--policy", str(ckpt)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "no valid goal_limits" in res.stderr
+
+
+def test_interrupt_sends_the_zero_goal(tmp_path: Path) -> None:
+    script = drive_script()[:4] + [rec(T0 + 30.0, ecodes.EV_SYN, ecodes.SYN_REPORT, 0)]  # held for 30 s
+    path = write_script(tmp_path / "long.jsonl", script)
+    cmd = [sys.executable, "-m", "robotd.cli", "teleop", "--events", str(path), "--dry-run", "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    first = json.loads(proc.stdout.readline())  # driving
+    proc.send_signal(signal.SIGINT)
+    rest, err = proc.communicate(timeout=10)
+    msgs = [first] + [json.loads(line) for line in rest.splitlines()]
+    assert proc.returncode == 0, err
+    assert first["enable"] and not msgs[-1]["enable"] and sum(not m["enable"] for m in msgs) == 1

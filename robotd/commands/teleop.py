@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import threading
 from pathlib import Path
@@ -92,7 +93,11 @@ def run(args: argparse.Namespace) -> int:
         log.setLevel(logging.INFO)
         log.propagate = False
     sink = (JsonLinesSink() if args.json else TextSink()) if args.dry_run else None
-    stats = run_teleop(config, threading.Event(), sink)
+    stop = threading.Event()
+    # Ctrl-C / systemctl stop end the loop cleanly, so a driven robot gets its zero goal
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    stats = run_teleop(config, stop, sink)
     log.info(
         "published %d goals (%d zero), %d E-stops, %d resets; device lost %d times",
         stats.goals, stats.zero_goals, stats.estops, stats.resets, stats.devices_lost,

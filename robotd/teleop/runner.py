@@ -42,6 +42,9 @@ log = logging.getLogger("robotd.teleop")
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 """Where the daemon listens by default."""
 
+SUMMARY_EVERY_S = 10.0
+"""Interval of the progress line in the log [s]."""
+
 
 @dataclass(frozen=True)
 class TeleopConfig:
@@ -201,6 +204,7 @@ class _Loop:
         self.core: TeleopCore | None = None
         self.fixed: Mapping | None = load_mapping(config.mapping) if config.mapping else None
         self.stats = TeleopStats()
+        self._next_summary = clock.stamp() + SUMMARY_EVERY_S
 
     def publish(self, outputs: list[Output] | Goal | None) -> None:
         items = [outputs] if isinstance(outputs, Goal) else (outputs or [])
@@ -247,8 +251,15 @@ class _Loop:
             self.apply(state, source)
 
     def tick(self) -> None:
-        if self.core is not None:
-            self.publish(self.core.tick(self.clock.stamp()))
+        if self.core is None:
+            return
+        now = self.clock.stamp()
+        self.publish(self.core.tick(now))
+        if now >= self._next_summary:
+            self._next_summary = now + SUMMARY_EVERY_S
+            state = "E-STOP" if self.core.estopped else ("driving" if self.core.enabled else "idle")
+            s = self.stats
+            log.info("%s: %d goals, %d E-stops, device lost %d times", state, s.goals, s.estops, s.devices_lost)
 
     def finish(self) -> None:
         if self.core is not None:
