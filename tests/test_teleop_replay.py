@@ -18,7 +18,7 @@ from evdev import AbsInfo, InputEvent, ecodes
 
 from robotd.messages import EStop, Goal
 from robotd.teleop import TeleopConfig, run_teleop
-from robotd.teleop.device import DeviceSource, looks_like_gamepad
+from robotd.teleop.device import DeviceError, DeviceSource, looks_like_gamepad
 from robotd.teleop.events import (
     DeviceRecord,
     EventRecord,
@@ -311,3 +311,14 @@ def test_interrupt_sends_the_zero_goal(tmp_path: Path) -> None:
     msgs = [first] + [json.loads(line) for line in rest.splitlines()]
     assert proc.returncode == 0, err
     assert first["enable"] and not msgs[-1]["enable"] and sum(not m["enable"] for m in msgs) == 1
+
+
+def test_a_named_device_that_is_not_a_gamepad_is_refused() -> None:
+    class Keyboard(FakePad):
+        def capabilities(self, verbose: bool = False, absinfo: bool = True) -> dict[int, list[Any]]:
+            return {ecodes.EV_KEY: [ecodes.KEY_A, ecodes.KEY_B]}
+
+    kbd = Keyboard("/dev/input/event3", "AT Translated Set 2 keyboard")
+    source = DeviceSource("/dev/input/event3", time.monotonic, lister=lambda: [kbd.path], opener=lambda p: kbd)
+    with pytest.raises(DeviceError, match="does not look like a gamepad"):
+        run_teleop(TeleopConfig(device=kbd.path), sink=lambda m: None, device_source=source)

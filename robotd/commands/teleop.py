@@ -35,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the goals instead of publishing them")
     p.add_argument("--json", action="store_true", help="with --dry-run: one JSON object per line")
     p.add_argument("--list-mappings", action="store_true", help="print the built-in mappings and exit")
+    p.add_argument("--list-devices", action="store_true", help="print the input devices and which look like gamepads")
 
 
 def _limits(args: argparse.Namespace) -> GoalLimits:
@@ -64,12 +65,25 @@ def _list_mappings() -> int:
     return 0
 
 
+def _list_devices() -> int:
+    from robotd.teleop.device import describe_devices, list_event_devices, unreadable_hint
+
+    devices = describe_devices(list_event_devices())
+    for path, name, pad in devices:
+        print(f"{path:22} {'gamepad' if pad else '-      '} {name}")
+    if not devices:
+        print("no readable input devices" + unreadable_hint())
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from robotd.teleop import TeleopConfig, run_teleop
     from robotd.teleop.publisher import JsonLinesSink, TextSink
 
     if args.list_mappings:
         return _list_mappings()
+    if args.list_devices:
+        return _list_devices()
     if args.fast and args.events is None:
         from robotd.errors import ConfigError
 

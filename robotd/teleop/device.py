@@ -9,6 +9,7 @@ and re-reads the device state on request (after ``SYN_DROPPED``).
 from __future__ import annotations
 
 import errno
+import glob
 import logging
 import os
 import re
@@ -24,7 +25,16 @@ from robotd.errors import RobotdError
 from robotd.teleop.events import DeviceRecord, EventRecord, LostRecord, Record, StateRecord, event_time
 from robotd.teleop.mapping import AxisRange
 
-__all__ = ["DeviceError", "DeviceLike", "DeviceSource", "looks_like_gamepad", "find_gamepad", "device_record"]
+__all__ = [
+    "DeviceError",
+    "DeviceLike",
+    "DeviceSource",
+    "looks_like_gamepad",
+    "find_gamepad",
+    "device_record",
+    "describe_devices",
+    "list_event_devices",
+]
 
 log = logging.getLogger("robotd.teleop")
 
@@ -72,6 +82,32 @@ def list_event_devices() -> list[str]:
 
 def _open_evdev(path: str) -> DeviceLike:
     return evdev.InputDevice(path)  # type: ignore[return-value]
+
+
+def unreadable_hint(input_dir: str = "/dev/input") -> str:
+    """A hint when some input devices exist but this user cannot read them."""
+    nodes = glob.glob(f"{input_dir}/event*")
+    unreadable = [n for n in nodes if not os.access(n, os.R_OK)]
+    if not unreadable:
+        return ""
+    return (
+        f"; {len(unreadable)} of {len(nodes)} input devices are not readable by this user: "
+        "join the 'input' group or install the udev rule from the README"
+    )
+
+
+def describe_devices(paths: Iterable[str], opener: Opener = _open_evdev) -> list[tuple[str, str, bool]]:
+    """(path, name, looks like a gamepad) for each device that opens."""
+    out = []
+    for path in paths:
+        try:
+            dev = opener(path)
+        except OSError as exc:
+            out.append((path, f"<cannot open: {exc.strerror}>", False))
+            continue
+        out.append((path, dev.name, looks_like_gamepad(dev.capabilities(absinfo=True))))
+        dev.close()
+    return out
 
 
 def find_gamepad(paths: Iterable[str], opener: Opener = _open_evdev) -> DeviceLike | None:
@@ -127,13 +163,22 @@ class DeviceSource:
 
     def _look(self) -> DeviceLike | None:
         if self.path is None:
-            return find_gamepad(self._lister(), self._opener)
-        if os.path.realpath(self.path) not in {os.path.realpath(p) for p in self._lister()}:
-            return None
-        dev = find_gamepad([self.path], self._opener)
+            dev = find_gamepad(self._lister(), self._opener)
+        elif os.path.realpath(self.path) not in {os.path.realpath(p) for p in self._lister()}:
+            dev = None
+        else:
+            dev = find_gamepad([self.path], self._opener)
+            if dev is None:
+                raise DeviceError(
+                    f"{self.path} does not look like a gamepad (needs ABS_X, ABS_Y and gamepad buttons): "
+                    "see robotd teleop --list-devices"
+                )
         if dev is None and not self._warned:
             self._warned = True
-            log.warning("%s does not look like a gamepad (needs ABS_X, ABS_Y and gamepad buttons); waiting", self.path)
+            log.warning("no gamepad %s yet: waiting for one (plug it in or pair it)%s",
+                        self.path or "found", unreadable_hint())
+        if dev is not None:
+            self._warned = False
         return dev
 
     def _wait_for_device(self, deadline: float) -> list[Record]:
