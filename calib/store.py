@@ -63,7 +63,7 @@ class CalibrationStore:
         """Write atomically: a temporary file in the same directory, fsync, rename."""
         path = self.path(record.uid)
         self.directory.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(record.to_dict(), indent=2, sort_keys=True) + "\n"
+        text = json.dumps(record.to_dict(), indent=2) + "\n"
         fd, tmp = tempfile.mkstemp(prefix=f".{record.uid}.", suffix=".tmp", dir=self.directory)
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as f:
