@@ -15,7 +15,7 @@ from evdev import ecodes
 from test_teleop_replay import T0, drive_script, rec
 
 from robotd.messages import EStop, Goal, estop_key, goal_key
-from robotd.teleop import TeleopConfig, run_teleop
+from robotd.teleop import TeleopConfig, TeleopThread, run_teleop
 from robotd.teleop.events import Recorder
 from robotd.teleop.publisher import PublishError
 
@@ -56,11 +56,33 @@ def test_replayed_events_reach_a_subscriber_as_goals(router: tuple[str, zenoh.Se
     assert len(stops) == 1 and stops[0].engage and stops[0].source == "teleop"
 
 
+def test_teleop_thread_publishes_and_stops_with_a_zero(router: tuple[str, zenoh.Session], tmp_path: Path) -> None:
+    endpoint, session = router
+    script = drive_script()[:4] + [rec(T0 + 30.0, ecodes.EV_SYN, ecodes.SYN_REPORT, 0)]  # held for 30 s
+    path = tmp_path / "long.jsonl"
+    with Recorder(path) as r:
+        for record in script:
+            r.write(record)
+    goals = session.declare_subscriber(goal_key("robot"), zenoh.handlers.FifoChannel(256))
+    with TeleopThread(TeleopConfig(events=path, connect=(endpoint,))) as teleop:
+        time.sleep(0.5)
+        assert teleop.alive
+    assert teleop.stats is not None and teleop.stats.zero_goals == 1
+    time.sleep(0.1)
+    got = [Goal.decode(bytes(s.payload)) for s in _drain(goals)]
+    assert 6 <= len(got) <= 14 and all(g.enable for g in got[:-1]) and not got[-1].enable
+
+
 def test_no_router_gives_a_clear_error(tmp_path: Path) -> None:
     config = TeleopConfig(events=tmp_path / "x.jsonl", connect=(f"unixsock-stream/{tmp_path / 'none.sock'}",))
     (tmp_path / "x.jsonl").write_text("")
     with pytest.raises(PublishError, match="start the daemon"):
         run_teleop(config)
+    teleop = TeleopThread(config).start()
+    time.sleep(0.2)
+    assert not teleop.alive
+    with pytest.raises(PublishError):
+        teleop.stop()
 
 
 def _drain(sub: zenoh.Subscriber) -> list[zenoh.Sample]:  # type: ignore[type-arg]

@@ -8,7 +8,7 @@ files in ``robotd/teleop/mappings``.
 
 from robotd.teleop.core import DEFAULT_GOAL_LIMITS, GoalLimits, TeleopCore, deadzone_1d, deadzone_2d
 from robotd.teleop.mapping import AxisRange, Mapping, builtin_mapping_names, load_mapping
-from robotd.teleop.runner import TeleopConfig, TeleopStats, limits_from_checkpoint, run_teleop
+from robotd.teleop.runner import TeleopConfig, TeleopStats, TeleopThread, limits_from_checkpoint, run_teleop
 
 __all__ = [
     "DEFAULT_GOAL_LIMITS",
@@ -22,6 +22,7 @@ __all__ = [
     "load_mapping",
     "TeleopConfig",
     "TeleopStats",
+    "TeleopThread",
     "limits_from_checkpoint",
     "run_teleop",
 ]

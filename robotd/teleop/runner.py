@@ -35,7 +35,7 @@ from robotd.teleop.events import (
 from robotd.teleop.mapping import AxisRange, Mapping, code_name, load_mapping, mapping_for_device
 from robotd.teleop.publisher import Sink, ZenohSink
 
-__all__ = ["TeleopConfig", "TeleopStats", "run_teleop", "ReplaySource", "limits_from_checkpoint", "DEFAULT_CONNECT"]
+__all__ = ["TeleopConfig", "TeleopStats", "TeleopThread", "run_teleop", "ReplaySource", "limits_from_checkpoint", "DEFAULT_CONNECT"]
 
 log = logging.getLogger("robotd.teleop")
 
@@ -332,3 +332,50 @@ def _run(loop: _Loop, source: DeviceSource | ReplaySource, clock: Clock, stop: t
             next_tick += period
             if next_tick < now:  # fell behind: skip missed ticks rather than burst
                 next_tick = now + period
+
+
+class TeleopThread:
+    """:func:`run_teleop` in a background thread (``robotd demo --gamepad``).
+
+    Use as a context manager or call :meth:`start` / :meth:`stop`; an error in
+    the thread is raised again by :meth:`stop` rather than lost.
+    """
+
+    def __init__(self, config: TeleopConfig, sink: Sink | None = None) -> None:
+        self.config = config
+        self.sink = sink
+        self.stop_event = threading.Event()
+        self.stats: TeleopStats | None = None
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name="robotd-teleop", daemon=True)
+
+    def _main(self) -> None:
+        try:
+            self.stats = run_teleop(self.config, self.stop_event, self.sink)
+        except BaseException as exc:  # handed to the caller by stop()
+            self.error = exc
+            log.error("teleop stopped: %s", exc)
+
+    def start(self) -> TeleopThread:
+        """Start the thread."""
+        self._thread.start()
+        return self
+
+    @property
+    def alive(self) -> bool:
+        """Whether teleop is still running."""
+        return self._thread.is_alive()
+
+    def stop(self, timeout: float = 5.0) -> TeleopStats | None:
+        """Stop (the zero goal goes out if driving), wait, and raise what the thread raised."""
+        self.stop_event.set()
+        self._thread.join(timeout)
+        if self.error is not None:
+            raise self.error
+        return self.stats
+
+    def __enter__(self) -> TeleopThread:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
