@@ -1,0 +1,49 @@
+"""``robotd collect``: random rollouts of designs in PyBullet, one .npz per design."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+HELP = "collect smooth random-action rollouts in simulation (one <design>.npz per design)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--designs", default="train",
+        help="train (12), transfer (132), all (144) or comma-separated 6-letter names (default: train)",
+    )
+    p.add_argument("--rollouts-per-joint", type=int, default=300, help="rollouts per actuated joint (default 300)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="base seed; every rollout has its own derived seed")
+    p.add_argument("--steps", type=int, default=100, help="control steps per rollout (default 100)")
+    p.add_argument("--no-start-noise", action="store_true", help="start every rollout from the nominal pose")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, help="output directory")
+
+
+def run(args: argparse.Namespace) -> int:
+    from modules_hw.design import DesignError, design_set
+    from robotd.errors import ConfigError
+    from sim_backend.rollouts import collect, load_rollouts
+
+    try:
+        names = design_set(args.designs)
+    except DesignError as exc:
+        raise ConfigError(f"--designs {args.designs!r}: {exc}") from exc
+    if args.rollouts_per_joint < 1 or args.steps < 1 or (args.workers is not None and args.workers < 1):
+        raise ConfigError("--rollouts-per-joint, --steps and --workers must be at least 1")
+    start = time.monotonic()
+    files = collect(
+        names, args.rollouts_per_joint, args.out, workers=args.workers, seed=args.seed, T=args.steps,
+        show_progress=not args.quiet, start_noise=not args.no_start_noise,
+    )
+    elapsed = time.monotonic() - start
+    total = 0
+    for path in files:
+        data = load_rollouts(path)
+        total += len(data)
+        upright = float(data.valid.mean())
+        print(f"{path}  {len(data)} rollouts x {data.actions.shape[1]} steps  upright steps {upright:.1%}")
+    print(f"collected {total} rollouts of {len(files)} designs in {elapsed:.1f} s -> {args.out}")
+    return 0

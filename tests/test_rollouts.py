@@ -1,0 +1,101 @@
+"""Smooth random actions, parallel collection on real PyBullet, and the on-disk format."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from modules_hw.design import Design
+from sim_backend.env import ModularEnv
+from sim_backend.rollouts import (
+    RolloutFormatError,
+    collect,
+    load_rollouts,
+    smooth_random_actions,
+)
+
+
+def test_smooth_random_actions_pass_through_their_knots_and_stay_smooth() -> None:
+    a = smooth_random_actions(np.random.default_rng(0), 4, T=100)
+    knots = np.random.default_rng(0).normal(0.0, 0.75, size=(11, 4))
+    assert a.shape == (100, 4)
+    assert a.min() >= -1.0 and a.max() <= 1.0
+    np.testing.assert_allclose(a[::10], np.clip(knots[:10], -1, 1), atol=1e-12)
+    white = np.random.default_rng(1).normal(0.0, 0.75, size=(100, 4))
+    assert np.abs(np.diff(a, 2, axis=0)).mean() < 0.1 * np.abs(np.diff(white, 2, axis=0)).mean()
+    many = smooth_random_actions(np.random.default_rng(2), 2000, T=100)
+    clipped_normal = np.clip(np.random.default_rng(3).normal(0.0, 0.75, 200_000), -1, 1)
+    assert many[::10].std() == pytest.approx(clipped_normal.std(), rel=0.03)
+
+
+def test_collect_round_trips_and_does_not_depend_on_the_worker_count(tmp_path: Path) -> None:
+    designs = ["wnwwnw", "lnwwnl"]
+    two = collect(designs, 1, tmp_path / "two", workers=2, seed=5, T=20, show_progress=False)
+    collect(designs, 1, tmp_path / "one", workers=1, seed=5, T=20, show_progress=False)
+    assert sorted(p.name for p in two) == ["lnwwnl.npz", "wnwwnw.npz"]
+    for name in designs:
+        a, b = load_rollouts(tmp_path / "two" / f"{name}.npz"), load_rollouts(tmp_path / "one" / f"{name}.npz")
+        design = Design.from_name(name)
+        assert a.design == design and len(a) == design.num_joints
+        assert a.states.dtype == np.float32 and a.states.shape[1] == 21
+        assert a.actions.shape == a.torques.shape == (len(a), 20, design.num_joints)
+        assert a.valid.dtype == bool and a.valid.shape == (len(a), 20)
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert a.meta["joint_names"] == design.joint_names() and a.meta["seed"] == 5
+        assert a.dt == pytest.approx(1 / 12)
+        with ModularEnv(design) as env:
+            assert a.slices == env.state_slices
+        parts = a.module_states()
+        assert [p.shape[-1] for p in parts] == [design.catalog[m.type].state_dim for m in design.modules]
+        assert np.abs(a.torques).max() > 0.1
+        assert np.abs(a.states[:, -1, :2] - a.states[:, 0, :2]).max() > 0.01  # the robots move
+
+
+def test_same_seed_same_data_other_seed_other_data(tmp_path: Path) -> None:
+    first = load_rollouts(collect(["wnwwnw"], 1, tmp_path / "a", workers=1, seed=1, T=10, show_progress=False)[0])
+    again = load_rollouts(collect(["wnwwnw"], 1, tmp_path / "b", workers=1, seed=1, T=10, show_progress=False)[0])
+    other = load_rollouts(collect(["wnwwnw"], 1, tmp_path / "c", workers=1, seed=2, T=10, show_progress=False)[0])
+    np.testing.assert_array_equal(first.states, again.states)
+    assert not np.allclose(first.actions, other.actions)
+
+
+def test_a_rollout_that_flips_is_marked_invalid_from_that_step(tmp_path: Path) -> None:
+    # the two-legged, two-wheeled lnwwnl falls over often under random actions
+    data = load_rollouts(collect(["lnwwnl"], 3, tmp_path, workers=1, seed=0, T=60, show_progress=False)[0])
+    flipped = ~data.valid.all(axis=1)
+    assert flipped.any()
+    for i in np.nonzero(flipped)[0]:
+        t = int(np.argmin(data.valid[i]))
+        assert not data.valid[i, t:].any() and data.valid[i, :t].all()
+        rp = data.states[i, t + 1, 3:5]
+        assert np.abs(rp).max() > np.pi / 2 - 1e-3
+        np.testing.assert_array_equal(data.states[i, -1], data.states[i, t + 1])
+
+
+def test_loading_refuses_other_files(tmp_path: Path) -> None:
+    path = tmp_path / "x.npz"
+    np.savez(path, states=np.zeros(1))
+    with pytest.raises(RolloutFormatError, match="robotd collect"):
+        load_rollouts(path)
+    np.savez(path, states=np.zeros(1), meta=np.array(json.dumps({"format": "robotd-rollouts", "version": 99})))
+    with pytest.raises(RolloutFormatError, match="version 99"):
+        load_rollouts(path)
+
+
+def test_cli_collect_writes_and_summarises(tmp_path: Path) -> None:
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "robotd.cli", "collect", "--designs", "wnwwnw", "--rollouts-per-joint", "1",
+           "--workers", "1", "--steps", "5", "--quiet", "--out", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert "collected 8 rollouts of 1 designs" in proc.stdout
+    assert load_rollouts(out / "wnwwnw.npz").states.shape == (8, 6, 24)
+    bad = subprocess.run([*cmd[:4], "--designs", "xyz", "--out", str(out)], capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert bad.returncode == 2 and "--designs" in bad.stderr
