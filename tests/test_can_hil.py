@@ -1,0 +1,53 @@
+"""The whole CAN path as hardware in the loop: can backend -> virtual bus -> emulated ODrives -> PyBullet."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from modules_hw.backend import JointCommand
+from modules_hw.design import Design
+from robotd.backends.can import CanBackend
+from robotd.can_hil import emulated_can_robot, sequential_transports
+
+TICK = 1.0 / 12.0
+
+
+def test_joint_motion_through_can_matches_the_physics(tmp_path: Path) -> None:
+    design = Design.from_name("lnnnnl")
+    channel = f"hil-{uuid.uuid4().hex[:8]}"
+    with emulated_can_robot(design, channel, calibration_dir=tmp_path) as robot:
+        backend = CanBackend(interface="virtual", calibration_dir=str(tmp_path))
+        backend.configure(design, robot.transports)
+        start = backend.read()
+        truth = robot.plant.joint_state()[0]
+        assert start.position == pytest.approx(truth, abs=1e-3)  # random encoder zeros, calibrated away
+        assert start.imu.rpy == pytest.approx(robot.plant.imu()[0], abs=2e-3)  # IMU frames carry the truth
+        backend.activate()
+        cmd = np.zeros(design.num_joints)
+        cmd[0] = 0.6  # leg 1 base yaw: turn it in the air-free direction, away from the body
+        t0 = robot.emulator.time
+        for _ in range(6):
+            backend.write(JointCommand(cmd, np.zeros(design.num_joints)))
+            time.sleep(TICK)
+            fb = backend.read()
+        elapsed = robot.emulator.time - t0
+        backend.close()
+    moved = fb.position - start.position
+    assert moved[0] == pytest.approx(0.6 * elapsed, rel=0.25)
+    assert np.all(np.abs(moved[1:]) < 0.05)
+    assert fb.velocity[0] == pytest.approx(0.6, abs=0.1)
+    assert robot.error is None
+
+
+def test_sequential_transports_shape() -> None:
+    t = sequential_transports(Design.from_name("lnnnnw"), "can0")
+    assert t == {
+        "body": {"can": {"bus": "can0", "imu_node_id": 63}},
+        "p1": {"can": {"bus": "can0", "node_ids": [1, 2, 3]}},
+        "p6": {"can": {"bus": "can0", "node_ids": [4, 5]}},
+    }
