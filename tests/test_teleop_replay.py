@@ -322,3 +322,19 @@ def test_a_named_device_that_is_not_a_gamepad_is_refused() -> None:
     source = DeviceSource("/dev/input/event3", time.monotonic, lister=lambda: [kbd.path], opener=lambda p: kbd)
     with pytest.raises(DeviceError, match="does not look like a gamepad"):
         run_teleop(TeleopConfig(device=kbd.path), sink=lambda m: None, device_source=source)
+
+
+def test_bad_event_files_name_the_line() -> None:
+    from robotd.teleop.events import EventFileError, parse_records
+
+    good = '{"kind": "event", "t": 1.0, "type": 1, "code": 310, "value": 1}'
+    cases = {
+        '{"kind": "event", "t": 1.0}': "f:2: record lacks the field 'type'",
+        "{nope": "f:2: not a valid record",
+        "[1, 2]": "f:2: expected a JSON object",
+        '{"kind": "wobble", "t": 1}': "unknown record kind 'wobble'",
+        '{"kind": "device", "t": 1, "absinfo": [{"code": 0, "min": 5, "max": 5}]}': "f:2: axis range needs max > min",
+    }
+    for line, message in cases.items():
+        with pytest.raises(EventFileError, match=message):
+            parse_records([good, line], "f")

@@ -189,9 +189,13 @@ def parse_records(lines: Iterable[str], name: str) -> list[Record]:
             if not isinstance(data, dict):
                 raise EventFileError(f"{where}: expected a JSON object")
             out.append(_decode(data, where))
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError, RobotdError) as exc:
-            if isinstance(exc, EventFileError):
-                raise
+        except EventFileError:
+            raise
+        except RobotdError as exc:
+            raise EventFileError(f"{where}: {exc}") from exc
+        except KeyError as exc:
+            raise EventFileError(f"{where}: record lacks the field {exc}; see robotd/teleop/events.py") from exc
+        except (json.JSONDecodeError, TypeError, ValueError) as exc:
             raise EventFileError(f"{where}: not a valid record ({exc}); see robotd/teleop/events.py") from exc
     return out
 
