@@ -146,8 +146,8 @@ def train_bc(
         loss.backward()
         opt.step()
         if step >= cfg.steps * 0.9:
-            tail.append(float(loss))
+            tail.append(loss.item())
         if step % 50 == 0:
-            bar.set_postfix(loss=f"{float(loss):.3f}")
+            bar.set_postfix(loss=f"{loss.item():.3f}")
     val_loss, val_mse = evaluate_bc(net, val, cfg.torque_weight)
     return BCResult(float(np.mean(tail)) if tail else float("nan"), val_loss, val_mse, sum(len(d) for d in train))

@@ -26,12 +26,30 @@ __all__ = [
     "build_policy",
     "policy_forward",
     "noise_std",
+    "init_weights",
 ]
 
 
 def build_policy(catalog: Catalog, config: GNNConfig) -> ModularGNN:
-    """A fresh GNN policy with the policy layouts of ``catalog``."""
-    return ModularGNN(catalog, layouts.policy_in_dims(catalog), layouts.policy_out_dims(catalog), config)
+    """A fresh GNN policy with the policy layouts of ``catalog`` (see :func:`init_weights`)."""
+    net = ModularGNN(catalog, layouts.policy_in_dims(catalog), layouts.policy_out_dims(catalog), config)
+    init_weights(net)
+    return net
+
+
+def init_weights(net: torch.nn.Module) -> None:
+    """He-uniform weights, zero biases on every linear layer.
+
+    With PyTorch's default initialisation the signal through the GNN's
+    chain of about 16 layers (input MLP, two rounds of message, cell and
+    update MLP, output MLP) shrinks to about 1e-6 of its input, so the
+    outputs barely depend on the inputs at first and behaviour cloning
+    stalls; with He initialisation the sensitivity starts near 0.1.
+    """
+    for mod in net.modules():
+        if isinstance(mod, torch.nn.Linear):
+            torch.nn.init.kaiming_uniform_(mod.weight, nonlinearity="relu")
+            torch.nn.init.zeros_(mod.bias)
 
 
 @dataclass(frozen=True)

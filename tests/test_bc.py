@@ -1,0 +1,69 @@
+"""Behaviour cloning: pairs are (observation t, action t+1), noise and masks apply, and it learns."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from modules_hw.catalog import DEFAULT_CATALOG
+from modules_hw.design import Design
+from policy.bc import bc_pairs, evaluate_bc, train_bc
+from policy.gnn import GNNConfig
+from policy.mbrl_config import BCConfig
+from policy.policy_net import PolicyLayout, build_policy
+from policy.trajdata import TrajData, load_trajdata, save_trajdata
+
+TINY = GNNConfig(internal=24, message=8, lstm_hidden=12, hidden=48)
+
+
+def _synthetic(name: str, runs: int, steps: int, seed: int) -> TrajData:
+    """Runs whose action at t+1 depends on the goal and the body's roll at t."""
+    d = Design.from_name(name)
+    rng = np.random.default_rng(seed)
+    s_dim = sum(d.catalog[m.type].state_dim for m in d.modules)
+    states = rng.normal(0, 0.1, (runs, steps + 1, s_dim))
+    goals = np.stack([rng.uniform(-0.3, 0.3, runs), np.zeros(runs), rng.uniform(-1, 1, runs)], -1)
+    target = 0.6 * np.tanh(goals[:, None, 0] / 0.1) + 2.0 * states[:, :steps, 3]  # from step t
+    actions = np.zeros((runs, steps, d.num_joints))
+    actions[:, 1:] = np.clip(target[:, :-1], -1, 1)[..., None]  # executed at t+1
+    effort = np.array([j.effort for m in d.modules for j in d.catalog[m.type].joints])
+    torques = 0.2 * actions * effort
+    torques[:, :, 0] = 0.0  # missing torque labels: masked
+    valid = np.ones((runs, steps), bool)
+    return TrajData(d, states, actions, torques, valid, goals)
+
+
+def test_pairs_use_next_action_and_mask_zero_torques(tmp_path: Path) -> None:
+    data = _synthetic("lnwwnl", runs=3, steps=6, seed=0)
+    data = replace(data, valid=data.valid.copy())
+    data.valid[0, 3:] = False  # run 0 flipped at step 3
+    path = save_trajdata(data, tmp_path / "lnwwnl.npz")
+    back = load_trajdata(path)
+    np.testing.assert_allclose(back.actions, data.actions, atol=1e-6)
+    pairs = bc_pairs(back, BCConfig())
+    assert len(pairs) == 3 * 5 - 3  # steps 1..5 per run; run 0 loses steps 3, 4, 5
+    layout = PolicyLayout.of(data.design)
+    assert pairs.inputs.shape == (len(pairs), layout.in_dim)
+    # first pair: observation of run 0 at step 0, action of step 1
+    np.testing.assert_allclose(pairs.u[0].numpy(), data.actions[0, 1], atol=1e-6)
+    np.testing.assert_allclose(pairs.inputs[0, :2].numpy(), data.states[0, 0, 3:5], atol=1e-6)
+    assert pairs.tau_mask[:, 0].sum() == 0 and pairs.tau_mask[:, 1:].all()
+    # noise: rpy 2e-3 on the body's roll/pitch, none on the goal
+    np.testing.assert_allclose(pairs.noise[:8].numpy(), [2e-3, 2e-3, 5e-3, 5e-3, 5e-3, 0, 0, 0], rtol=1e-6)
+
+
+def test_behaviour_cloning_learns_the_goal_dependence() -> None:
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    cfg = BCConfig(steps=200, batch_per_design=64, lr=3e-3)
+    data = [bc_pairs(_synthetic(n, runs=40, steps=12, seed=i), cfg) for i, n in enumerate(["wnwwnw", "lnllnl"])]
+    net = build_policy(DEFAULT_CATALOG, TINY)
+    before = evaluate_bc(net, data, cfg.torque_weight)
+    result = train_bc(net, data, cfg, seed=0, progress=False)
+    variance = float(np.mean([float(d.u.var()) for d in data]))
+    assert result.val_u_mse < 0.1 * variance, (result, variance)
+    assert result.val_loss < before[0] - 0.5
+    assert result.pairs > 0
