@@ -204,7 +204,7 @@ class ModularEnv:
             p.changeDynamics(self.body_id, links.get(fr.link, -1), physicsClientId=c, **kw)
         for j, damping in zip(self._j.index, self._j.damping, strict=True):
             p.changeDynamics(self.body_id, j, jointDamping=float(damping), physicsClientId=c)
-        self._com_local = np.array(p.getDynamicsInfo(self.body_id, -1, physicsClientId=c)[3])
+        self._com_local: tuple[float, float, float] = p.getDynamicsInfo(self.body_id, -1, physicsClientId=c)[3]
 
     # -- Gymnasium-style API ---------------------------------------------------------
 
@@ -307,20 +307,22 @@ class ModularEnv:
     # -- state ---------------------------------------------------------------------
 
     def _read(self) -> None:
-        c, b = self._client, self.body_id
-        js = p.getJointStates(b, self._j.index, physicsClientId=c)
-        self._q = np.array([s[0] for s in js])
-        self._dq = np.array([s[1] for s in js])
-        self._tau = np.array([s[3] for s in js])
+        """Fetch joints and base in as few calls as possible; plain floats beat numpy on 3-vectors."""
+        c, b, n = self._client, self.body_id, self.num_joints
+        q, dq, _, tau = zip(*p.getJointStates(b, self._j.index, physicsClientId=c), strict=True)
         pos, orn = p.getBasePositionAndOrientation(b, physicsClientId=c)
-        lin, ang = p.getBaseVelocity(b, physicsClientId=c)
-        self._rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        offset = self._rot @ self._com_local
-        w = np.array(ang)
-        origin = np.array(pos) - offset
-        v = np.array(lin) - np.cross(w, offset)
-        rpy = p.getEulerFromQuaternion(orn)
-        self._base = np.concatenate([origin, rpy, v, w])
+        (vx, vy, vz), (wx, wy, wz) = p.getBaseVelocity(b, physicsClientId=c)
+        m = p.getMatrixFromQuaternion(orn)
+        cx, cy, cz = self._com_local
+        ox, oy, oz = m[0] * cx + m[1] * cy + m[2] * cz, m[3] * cx + m[4] * cy + m[5] * cz, m[6] * cx + m[7] * cy + m[8] * cz
+        base = (
+            pos[0] - ox, pos[1] - oy, pos[2] - oz, *p.getEulerFromQuaternion(orn),
+            vx - (wy * oz - wz * oy), vy - (wz * ox - wx * oz), vz - (wx * oy - wy * ox), wx, wy, wz,
+        )
+        self._full = np.array((*base, *q, *dq, *tau))  # [base 12 | q n | dq n | tau n]
+        self._base, self._q = self._full[:12], self._full[12 : 12 + n]
+        self._dq, self._tau = self._full[12 + n : 12 + 2 * n], self._full[12 + 2 * n :]
+        self._rot = m
 
     def base_state(self) -> np.ndarray:
         """The body's 12-vector: chassis origin x, y, z, roll, pitch, yaw, world lin vel, world ang vel."""
@@ -332,11 +334,11 @@ class ModularEnv:
 
     def body_gyro(self) -> np.ndarray:
         """Angular rate in the body frame [rad/s] (what the IMU measures)."""
-        return np.asarray(self._rot.T @ self._base[9:12])
+        return np.asarray(np.reshape(self._rot, (3, 3)).T @ self._base[9:12])
 
     def flat_state(self) -> np.ndarray:
         """All module states concatenated (``state_slices`` index it)."""
-        return np.concatenate([self._base, self._q, self._dq])[self._gather]
+        return self._full[self._gather]
 
     def module_states(self) -> list[np.ndarray]:
         """Per-module states in ``design.modules`` order."""
@@ -359,17 +361,17 @@ class ModularEnv:
         flat = np.concatenate([np.asarray(s, dtype=float).ravel() for s in module_states])
         if flat.shape != (self.state_dim,):
             raise SimError(f"module states hold {flat.size} values; this design's state has {self.state_dim}")
-        full = np.concatenate([self._base, self._q, self._dq])
+        full = self._full.copy()
         full[self._gather] = flat
         n = self.num_joints
-        self._teleport(full[:12], full[12 : 12 + n], full[12 + n :])
+        self._teleport(full[:12], full[12 : 12 + n], full[12 + n : 12 + 2 * n])
         self._read()
 
     def _teleport(self, base: np.ndarray, q: np.ndarray, dq: np.ndarray) -> None:
         c, b = self._client, self.body_id
         orn = p.getQuaternionFromEuler(base[3:6].tolist())
         rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        offset = rot @ self._com_local
+        offset = rot @ np.array(self._com_local)
         w = base[9:12]
         p.resetBasePositionAndOrientation(b, (base[:3] + offset).tolist(), orn, physicsClientId=c)
         p.resetBaseVelocity(b, (base[6:9] + np.cross(w, offset)).tolist(), w.tolist(), physicsClientId=c)

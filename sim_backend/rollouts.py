@@ -61,7 +61,7 @@ __all__ = [
 FORMAT = "robotd-rollouts"
 FORMAT_VERSION = 1
 CHUNK = 10
-"""Rollouts per worker task."""
+"""Most rollouts per worker task (fewer for small designs, so work spreads evenly)."""
 
 
 class RolloutFormatError(ValueError):
@@ -166,15 +166,16 @@ def collect(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ds = [_as_design(d) for d in designs]
+    nproc = workers or os.cpu_count() or 1
     tasks = [
-        _Task(d.to_json(), d.label(), s, min(s + CHUNK, n), seed, T, start_noise)
+        _Task(d.to_json(), d.label(), s, min(s + chunk, n), seed, T, start_noise)
         for d in ds
         for n in [rollouts_per_joint * d.num_joints]
-        for s in range(0, n, CHUNK)
+        for chunk in [max(1, min(CHUNK, n // (4 * nproc)))]
+        for s in range(0, n, chunk)
     ]
-    pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints, T) for d in ds}
+    pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints) for d in ds}
     written: list[Path] = []
-    nproc = workers or os.cpu_count() or 1
     with tqdm(total=sum(t.stop - t.start for t in tasks), unit="rollout", disable=not show_progress) as bar:
         for task, arrays in _results(tasks, nproc):
             done = pending[task.design_json].add(task.start, arrays)
@@ -207,16 +208,13 @@ def _close_envs() -> None:
 class _Pending:
     """A design's rollouts as they come back from the workers."""
 
-    def __init__(self, design: Design, n: int, T: int) -> None:
-        s = sum(design.catalog[m.type].state_dim for m in design.modules)
-        a = design.num_joints
+    def __init__(self, design: Design, n: int) -> None:
         self.design, self.n, self.filled = design, n, 0
-        self.arrays = [
-            np.zeros((n, T + 1, s), np.float32), np.zeros((n, T, a), np.float32),
-            np.zeros((n, T, a), np.float32), np.zeros((n, T), bool),
-        ]
+        self.arrays: list[np.ndarray] = []
 
     def add(self, start: int, arrays: tuple[np.ndarray, ...]) -> bool:
+        if not self.arrays:  # allocated on first use: only designs in flight hold memory
+            self.arrays = [np.zeros((self.n, *a.shape[1:]), a.dtype) for a in arrays]
         for dst, src in zip(self.arrays, arrays, strict=True):
             dst[start : start + len(src)] = src
         self.filled += len(arrays[0])
