@@ -67,7 +67,7 @@ def bus_rate(n: int = 20_000) -> float:
 
 
 def cache_frames(cache: FeedbackCache) -> int:
-    return cache._counter.totals()[0]
+    return cache.frames_received
 
 
 def cyclic_bits_per_s(joints: int, cfg: EmulatorConfig, imu: bool = True) -> float:

@@ -244,3 +244,11 @@ def test_watchdog_idles_axes_when_the_commanding_side_dies(channel: str) -> None
         assert all(a.state == od.AxisState.IDLE for a in robot.emulator.axes)
         assert all(a.error & od.AxisError.WATCHDOG_TIMER_EXPIRED for a in robot.emulator.axes)
         assert plant.velocity == pytest.approx(np.zeros(2), abs=1e-3)
+
+
+@pytest.mark.parametrize("bad", [[1, 2, "3"], [1, 2, 64], [1, 2, True], [1, 2, -1]])
+def test_hostile_node_ids_refused(robot: EmulatedRobot, bad: list[object]) -> None:
+    transports = dict(robot.transports)
+    transports["p1"] = {"can": {"bus": "x", "node_ids": bad}}
+    with pytest.raises(BackendFault, match="node id"):
+        CanBackend(interface="virtual").configure(DESIGN, transports)

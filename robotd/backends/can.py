@@ -95,7 +95,7 @@ def can_layout(design: Design, transports: Mapping[str, Mapping[str, Any]] | Non
             continue
         addr = dict((transports or {}).get(m.uid, {}).get("can", {}))
         bus = addr.get("bus", channel)
-        if bus is None:
+        if not isinstance(bus, str) or not bus:
             raise BackendFault(f"module {m.uid!r} announced no CAN bus and the can backend has no default channel")
         if mtype.joints:
             ids = list(addr.get("node_ids", []))
@@ -105,15 +105,21 @@ def can_layout(design: Design, transports: Mapping[str, Mapping[str, Any]] | Non
                     "one per joint in joint order"
                 )
             buses += [str(bus)] * len(ids)
-            nodes += [int(n) for n in ids]
+            nodes += [_node_id(m.uid, n) for n in ids]
         if mtype.has_imu:
             if "imu_node_id" not in addr:
                 raise BackendFault(f"module {m.uid!r} carries the IMU but announced no imu_node_id")
-            imu = (str(bus), int(addr["imu_node_id"]))
+            imu = (str(bus), _node_id(m.uid, addr["imu_node_id"]))
     pairs = list(zip(buses, nodes, strict=True))
     if len(set(pairs)) != len(pairs):
         raise BackendFault(f"two joints share a CAN node id on one bus: {sorted(pairs)}")
     return _Layout(tuple(buses), tuple(nodes), imu)
+
+
+def _node_id(uid: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= od.MAX_NODE_ID:
+        raise BackendFault(f"module {uid!r} announced node id {value!r}; node ids are integers 0..{od.MAX_NODE_ID}")
+    return value
 
 
 class _FrameLog:

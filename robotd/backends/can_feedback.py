@@ -131,6 +131,11 @@ class FeedbackCache(can.Listener):
 
     # -- control loop side ---------------------------------------------------------
 
+    @property
+    def frames_received(self) -> int:
+        """Frames this cache has seen (all of them, also foreign and bad ones)."""
+        return self._counter.totals()[0]
+
     def snapshot(self) -> AxisSnapshot:
         with self._lock:
             return AxisSnapshot(
