@@ -30,7 +30,6 @@ every frame sent and received with python-can's own logger (candump .log).
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -44,9 +43,10 @@ from calib.store import CalibrationStore
 from modules_hw import odrive as od
 from modules_hw.backend import Backend, BackendFault, Feedback, ImuReading, JointCommand
 from modules_hw.design import Design
-from robotd.backends.can_feedback import BitCounter, FeedbackCache
+from robotd.backends.can_feedback import BitCounter, FeedbackCache, FrameLog
+from robotd.backends.can_layout import can_layout
 
-__all__ = ["CanBackendConfig", "CanBackend", "can_layout"]
+__all__ = ["CanBackendConfig", "CanBackend"]
 
 log = logging.getLogger(__name__)
 
@@ -75,69 +75,6 @@ class CanBackendConfig:
     """Write every frame sent and received to this candump ``.log`` file."""
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """Where each joint lives: bus name and node id; the IMU's bus and node."""
-
-    bus: tuple[str, ...]
-    node: tuple[int, ...]
-    imu: tuple[str, int] | None
-
-
-def can_layout(design: Design, transports: Mapping[str, Mapping[str, Any]] | None, channel: str | None) -> _Layout:
-    """Joint -> (bus, node id) from the descriptors' transport dicts; BackendFault when one is missing."""
-    buses: list[str] = []
-    nodes: list[int] = []
-    imu: tuple[str, int] | None = None
-    for m in design.modules:
-        mtype = design.catalog[m.type]
-        if not mtype.joints and not mtype.has_imu:
-            continue
-        addr = dict((transports or {}).get(m.uid, {}).get("can", {}))
-        bus = addr.get("bus", channel)
-        if not isinstance(bus, str) or not bus:
-            raise BackendFault(f"module {m.uid!r} announced no CAN bus and the can backend has no default channel")
-        if mtype.joints:
-            ids = list(addr.get("node_ids", []))
-            if len(ids) != mtype.num_joints:
-                raise BackendFault(
-                    f"module {m.uid!r} ({m.type}) announced node ids {ids}; it needs {mtype.num_joints}, "
-                    "one per joint in joint order"
-                )
-            buses += [str(bus)] * len(ids)
-            nodes += [_node_id(m.uid, n) for n in ids]
-        if mtype.has_imu:
-            if "imu_node_id" not in addr:
-                raise BackendFault(f"module {m.uid!r} carries the IMU but announced no imu_node_id")
-            imu = (str(bus), _node_id(m.uid, addr["imu_node_id"]))
-    pairs = list(zip(buses, nodes, strict=True))
-    if len(set(pairs)) != len(pairs):
-        raise BackendFault(f"two joints share a CAN node id on one bus: {sorted(pairs)}")
-    return _Layout(tuple(buses), tuple(nodes), imu)
-
-
-def _node_id(uid: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= od.MAX_NODE_ID:
-        raise BackendFault(f"module {uid!r} announced node id {value!r}; node ids are integers 0..{od.MAX_NODE_ID}")
-    return value
-
-
-class _FrameLog:
-    """python-can's Logger behind a lock (frames come from the notifier threads and the loop)."""
-
-    def __init__(self, path: str) -> None:
-        self._writer = can.Logger(path)
-        self._lock = threading.Lock()
-
-    def __call__(self, msg: can.Message) -> None:
-        with self._lock:
-            self._writer.on_message_received(msg)
-
-    def stop(self) -> None:
-        with self._lock:
-            self._writer.stop()
-
-
 class CanBackend(Backend):
     """ODrive CAN Simple axes + the body's IMU frames on python-can buses."""
 
@@ -148,7 +85,7 @@ class CanBackend(Backend):
         self._buses: dict[str, can.BusABC] = {}
         self._notifiers: list[can.Notifier] = []
         self._caches: dict[str, FeedbackCache] = {}
-        self._log: _FrameLog | None = None
+        self._log: FrameLog | None = None
         self._tx = BitCounter()
         self._rx = BitCounter()
         self._active = False
@@ -165,7 +102,7 @@ class CanBackend(Backend):
         self._load_calibration(design)
         self._vmax, self._effort = _limits(design)
         if self.config.can_log:
-            self._log = _FrameLog(self.config.can_log)
+            self._log = FrameLog(self.config.can_log)
         try:
             for name in sorted(set(layout.bus) | ({layout.imu[0]} if layout.imu else set())):
                 self._open_bus(name)

@@ -22,7 +22,7 @@ import numpy as np
 from modules_hw import imu_can
 from modules_hw import odrive as od
 
-__all__ = ["AxisSnapshot", "FeedbackCache", "BitCounter"]
+__all__ = ["AxisSnapshot", "FeedbackCache", "BitCounter", "FrameLog"]
 
 log = logging.getLogger(__name__)
 _LOGGED_DECODE_ERRORS = 5
@@ -148,3 +148,19 @@ class FeedbackCache(can.Listener):
         """Forget cached axis errors after Clear_Errors (the next heartbeat tells the truth)."""
         with self._lock:
             self._err[:] = 0
+
+
+class FrameLog:
+    """python-can's Logger behind a lock (frames come from the notifier threads and the loop)."""
+
+    def __init__(self, path: str) -> None:
+        self._writer = can.Logger(path)
+        self._lock = threading.Lock()
+
+    def __call__(self, msg: can.Message) -> None:
+        with self._lock:
+            self._writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        with self._lock:
+            self._writer.stop()
