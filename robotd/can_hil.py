@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,6 +164,11 @@ class EmulatedRobot:
     calibration_dir: Path | None = None
     error: BaseException | None = None
     """Set when the physics thread died (the axes then fall silent: stale feedback)."""
+
+    @property
+    def ground_truth(self) -> Callable[[], np.ndarray] | None:
+        """The physics' true body state (for scoring a run), where the plant has one."""
+        return self.plant.base_state if isinstance(self.plant, BulletPlant) else None
 
 
 @contextmanager

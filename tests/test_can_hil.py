@@ -21,9 +21,10 @@ def test_joint_motion_through_can_matches_the_physics(tmp_path: Path) -> None:
     design = Design.from_name("lnnnnl")
     channel = f"hil-{uuid.uuid4().hex[:8]}"
     with emulated_can_robot(design, channel, calibration_dir=tmp_path) as robot:
-        backend = CanBackend(interface="virtual", calibration_dir=str(tmp_path))
+        backend = CanBackend(interface="virtual", calibration_dir=str(tmp_path), ground_truth=robot.ground_truth)
         backend.configure(design, robot.transports)
         start = backend.read()
+        assert start.base_state is not None and start.base_state.shape == (12,)
         truth = robot.plant.joint_state()[0]
         assert start.position == pytest.approx(truth, abs=1e-3)  # random encoder zeros, calibrated away
         assert start.imu.rpy == pytest.approx(robot.plant.imu()[0], abs=2e-3)  # IMU frames carry the truth

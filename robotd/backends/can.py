@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,8 +80,15 @@ class CanBackend(Backend):
 
     name = "can"
 
-    def __init__(self, **options: Any) -> None:
+    def __init__(self, *, ground_truth: Callable[[], np.ndarray] | None = None, **options: Any) -> None:
+        """``options`` are :class:`CanBackendConfig` fields.
+
+        ``ground_truth`` (emulation only, never from a config file): returns the
+        true 12-vector body state for ``Feedback.base_state``, so a
+        hardware-in-the-loop run can score itself like the sim backend.
+        """
         self.config = CanBackendConfig(**options)
+        self._ground_truth = ground_truth
         self._buses: dict[str, can.BusABC] = {}
         self._notifiers: list[can.Notifier] = []
         self._caches: dict[str, FeedbackCache] = {}
@@ -225,6 +232,7 @@ class CanBackend(Backend):
             velocity=c.joint_vel(s["vel"]),
             torque=c.joint_torque(s["torque"]),
             imu=ImuReading(rpy, gyro - self._gyro_bias),
+            base_state=None if self._ground_truth is None else self._ground_truth(),
             info=self._bus_info(),
         )
 
