@@ -2,7 +2,9 @@
 
 Per module type there is an input function, one message function per port,
 an LSTM-style update cell (its hidden state reset at every forward pass)
-followed by an MLP, and an output function giving a Gaussian (mean and a
+followed by an MLP whose output is added to the internal state (a residual
+update: it keeps the module's own input in view and trains much faster),
+and an output function giving a Gaussian (mean and a
 soft-clamped log-variance). Each of ``n_int`` propagation steps sends a
 message out of every port; a module's incoming messages are concatenated
 in its port order, zeros for an empty port, so a module can tell where it
@@ -106,12 +108,12 @@ class TypeNet(nn.Module):
         return torch.tanh(self.msg(x))
 
     def step(self, x: Tensor, incoming: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """One LSTM-style update: (new internal state, h, c)."""
+        """One LSTM-style update: (internal state + MLP(h), h, c)."""
         gates = self.cell(torch.cat([incoming, x, h], dim=-1))
         i, f, g, o = gates.chunk(4, dim=-1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
-        return self.update(h), h, c
+        return x + self.update(h), h, c
 
 
 class ModularGNN(nn.Module):

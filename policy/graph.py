@@ -211,7 +211,10 @@ class GraphBatch:
         return sum(int(dims[t]) for t in self.templates[group].types)
 
     def pack(self, flat: Sequence[torch.Tensor], dims: Mapping[str, int]) -> dict[str, torch.Tensor]:
-        """Per-group flat tensors [count_g, D_g] -> per-type tensors [n_t, dims[t]]."""
+        """Per-group flat tensors [..., count_g, D_g] -> per-type tensors [..., n_t, dims[t]].
+
+        Leading dimensions (e.g. time) are kept and must agree across groups.
+        """
         if len(flat) != len(self.groups):
             raise ValueError(f"pack needs {len(self.groups)} tensors (one per design group), got {len(flat)}")
         cols = self._columns(dims)
@@ -220,15 +223,16 @@ class GraphBatch:
             dim = int(dims[t])
             parts = []
             for x, (c, _), (_, count), tpl in zip(flat, cols, self.groups, self.templates, strict=True):
+                lead = x.shape[:-2]
                 if dim == 0:
-                    parts.append(x.new_zeros(count * tpl.count_of[t], 0))
+                    parts.append(x.new_zeros(*lead, count * tpl.count_of[t], 0))
                 else:
-                    parts.append(x.index_select(-1, c[t]).reshape(-1, dim))
-            out[t] = torch.cat(parts)
+                    parts.append(x.index_select(-1, c[t]).reshape(*lead, -1, dim))
+            out[t] = torch.cat(parts, dim=-2)
         return out
 
     def unpack(self, per_type: Mapping[str, torch.Tensor], dims: Mapping[str, int]) -> list[torch.Tensor]:
-        """Per-type tensors [n_t, dims[t]] -> per-group flat tensors [count_g, D_g] (design order)."""
+        """Per-type tensors [..., n_t, dims[t]] -> per-group flat tensors [..., count_g, D_g] (design order)."""
         cols = self._columns(dims)
         out = []
         for g, (_, count) in enumerate(self.groups):
@@ -237,8 +241,8 @@ class GraphBatch:
             for t in self.type_names:
                 k = tpl.count_of[t]
                 start = self.row_offset[g][t]
-                rows = per_type[t][start : start + count * k]
-                pieces.append(rows.reshape(count, k * int(dims[t])))
+                rows = per_type[t][..., start : start + count * k, :]
+                pieces.append(rows.reshape(*rows.shape[:-2], count, k * int(dims[t])))
             out.append(torch.cat(pieces, dim=-1).index_select(-1, cols[g][1]))
         return out
 

@@ -1,0 +1,229 @@
+"""Training the dynamics model (GNN or an MLP baseline) on rollouts.
+
+The schedule is the paper's (PAPER_FACTS.md): Adam (lr 1e-3, weight decay
+1e-4), multi-step NLL with discount 0.95, a sequence-length curriculum
+(1 -> 9 predicted steps, +1 every ``seq_every`` steps) and a designs-per-step
+curriculum (``designs_start``, +1 every ``designs_every`` steps). All designs
+of a step are batched into ONE GraphBatch and one backward pass: the same
+gradient as accumulating per-design losses (each weighted by its share of
+module outputs), at a fraction of the cost.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from modules_hw.catalog import Catalog
+from modules_hw.design import Design
+from policy.data import Rollouts
+from policy.gnn import GNNConfig, ModularGNN
+from policy.graph import GraphBatch
+from policy.layouts import model_in_dims, model_out_dims
+from policy.model import DynamicsModel, TypeStates, normalisation_stats
+
+__all__ = ["TrainConfig", "ModelTrainer", "build_core", "ARCHS", "Batch"]
+
+ARCHS = ("gnn", "hc-mlp", "trunk-mlp")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Schedule of model training (defaults: the paper's)."""
+
+    steps: int = 10000
+    """Optimiser steps in total."""
+    batch_per_design: int = 500
+    """Windows per design per step."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    weight_decay: float = 1e-4
+    """Adam weight decay."""
+    discount: float = 0.95
+    """Per-step discount of the multi-step loss."""
+    seq_start: int = 1
+    """Predicted steps at the start of the sequence-length curriculum."""
+    seq_max: int = 9
+    """Predicted steps at the end of the curriculum."""
+    seq_every: int = 1000
+    """Optimiser steps between sequence-length increments."""
+    designs_start: int = 6
+    """Designs per step at the start of the designs curriculum."""
+    designs_every: int = 1500
+    """Optimiser steps between increments of designs per step."""
+    val_every: int = 500
+    """Optimiser steps between validations."""
+    val_horizon: int = 9
+    """Predicted steps of the validation error."""
+    val_windows: int = 400
+    """Validation windows per design (fixed, drawn once)."""
+    normalise: bool = True
+    """Standardise model inputs and output deltas with training-data statistics."""
+    seed: int = 0
+    """Seed of window sampling and design choice."""
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class Batch:
+    """Windows of several designs packed per module type."""
+
+    graph: GraphBatch
+    states: TypeStates
+    """[H+1, n_t, S_t] true world-frame states."""
+    actions: TypeStates
+    """[H, n_t, A_t] actions."""
+
+
+def build_core(arch: str, catalog: Catalog, designs: Sequence[str], config: GNNConfig,
+               in_dims: Mapping[str, int] | None = None, out_dims: Mapping[str, int] | None = None) -> nn.Module:
+    """The network of an architecture, sized by ``config`` (MLPs use its hidden width and layers)."""
+    from policy.mlp import HardwareConditionedMLP, SharedTrunkMLP
+
+    ind = dict(in_dims or model_in_dims(catalog))
+    outd = dict(out_dims or model_out_dims(catalog))
+    if arch == "gnn":
+        return ModularGNN(catalog, ind, outd, config)
+    if arch == "hc-mlp":
+        return HardwareConditionedMLP(catalog, ind, outd, config)
+    if arch == "trunk-mlp":
+        return SharedTrunkMLP(catalog, ind, outd, config, designs)
+    raise ValueError(f"unknown architecture {arch!r}; choose one of {', '.join(ARCHS)}")
+
+
+def make_batch(catalog: Catalog, data: Mapping[str, Rollouts], names: Sequence[str],
+               windows: Sequence[tuple[np.ndarray, np.ndarray]]) -> Batch:
+    """Pack per-design windows (states [H+1, n, S], actions [H, n, A]) into one batch."""
+    designs = [data[n].design for n in names]
+    graph = GraphBatch.from_designs(designs, [w[0].shape[1] for w in windows])
+    sd = {t.name: t.state_dim for t in catalog.types}
+    ad = {t.name: t.action_dim for t in catalog.types}
+    states = graph.pack([torch.from_numpy(s) for s, _ in windows], sd)
+    actions = graph.pack([torch.from_numpy(a) for _, a in windows], ad)
+    return Batch(graph, states, actions)
+
+
+class ModelTrainer:
+    """Trains a :class:`DynamicsModel` on per-design training rollouts; validates on held-out ones."""
+
+    def __init__(self, model: DynamicsModel, train: Mapping[str, Rollouts], val: Mapping[str, Rollouts],
+                 config: TrainConfig) -> None:
+        self.model = model
+        self.train_data = dict(train)
+        self.val_data = dict(val)
+        self.cfg = config
+        self.names = sorted(self.train_data)
+        self.step = 0
+        self.rng = np.random.default_rng(config.seed)
+        self.opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.history: list[dict[str, Any]] = []
+        self._val_batch = self._fixed_val_batch()
+
+    def fit_normalisation(self, windows: int = 2000) -> None:
+        """Set the model's normalisation from training windows of one step."""
+        batch = self._batch(self.names, 1, windows)
+        self.model.set_normalisation(normalisation_stats(self.model.catalog, batch.states, batch.actions))
+
+    def horizon(self, step: int) -> int:
+        c = self.cfg
+        return min(c.seq_start + step // max(c.seq_every, 1), c.seq_max)
+
+    def designs_per_step(self, step: int) -> int:
+        c = self.cfg
+        return min(c.designs_start + step // max(c.designs_every, 1), len(self.names))
+
+    def _batch(self, names: Sequence[str], horizon: int, n: int) -> Batch:
+        windows = [self.train_data[m].sample(self.rng, horizon, n) for m in names]
+        return make_batch(self.model.catalog, self.train_data, names, windows)
+
+    def _fixed_val_batch(self) -> Batch | None:
+        if not self.val_data:
+            return None
+        rng = np.random.default_rng(self.cfg.seed + 1)
+        names = sorted(self.val_data)
+        windows = [self.val_data[m].sample(rng, self.cfg.val_horizon, self.cfg.val_windows) for m in names]
+        return make_batch(self.model.catalog, self.val_data, names, windows)
+
+    def train_step(self) -> float:
+        """One optimiser step over a random subset of designs; returns the loss."""
+        k = self.designs_per_step(self.step)
+        pick = sorted(self.rng.choice(len(self.names), size=k, replace=False))
+        batch = self._batch([self.names[i] for i in pick], self.horizon(self.step), self.cfg.batch_per_design)
+        self.model.train()
+        loss = self.model.loss(batch.graph, batch.states, batch.actions, self.cfg.discount)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.step += 1
+        return float(loss.detach())
+
+    def validate(self) -> dict[str, Any]:
+        """Multi-step validation error per design and against the constant baseline."""
+        if self._val_batch is None:
+            return {}
+        self.model.eval()
+        out: dict[str, Any] = {"step": self.step, "designs": {}}
+        names = sorted(self.val_data)
+        for g, name in enumerate(names):
+            single = self._design_slice(self._val_batch, g, name)
+            err, base = self.model.multistep_error(single.graph, single.states, single.actions)
+            out["designs"][name] = {"error": float(err.mean()), "baseline": float(base.mean()),
+                                    "error_per_step": [float(e) for e in err]}
+        vals = out["designs"].values()
+        out["error"] = float(np.mean([v["error"] for v in vals]))
+        out["baseline"] = float(np.mean([v["baseline"] for v in vals]))
+        self.history.append(out)
+        return out
+
+    def _design_slice(self, batch: Batch, g: int, name: str) -> Batch:
+        graph = batch.graph
+        design, count = graph.groups[g]
+        single = GraphBatch.from_designs([design], [count])
+        states = {t: v[:, graph.row_offset[g][t] : graph.row_offset[g][t] + single.num_modules[t]]
+                  for t, v in batch.states.items()}
+        actions = {t: v[:, graph.row_offset[g][t] : graph.row_offset[g][t] + single.num_modules[t]]
+                   for t, v in batch.actions.items()}
+        return Batch(single, states, actions)
+
+    def run(self, steps: int, progress: bool = True,
+            on_validate: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+        """Train until ``steps`` optimiser steps in total; validate periodically and at the end."""
+        from tqdm import tqdm
+
+        result: dict[str, Any] = {}
+        bar = tqdm(total=steps, initial=self.step, disable=not progress, desc="model", unit="step")
+        while self.step < steps:
+            loss = self.train_step()
+            bar.update(1)
+            if self.step % 10 == 0:
+                bar.set_postfix(loss=f"{loss:.3f}", H=self.horizon(self.step))
+            if self.step % self.cfg.val_every == 0 or self.step == steps:
+                result = self.validate()
+                bar.write(f"step {self.step}: val error {result.get('error', float('nan')):.4f} "
+                          f"(constant baseline {result.get('baseline', float('nan')):.4f})")
+                if on_validate is not None:
+                    on_validate(result)
+        bar.close()
+        return result or self.validate()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Resumable trainer state (optimiser, step, RNG) next to the model weights."""
+        return {"opt": self.opt.state_dict(), "step": self.step, "rng": self.rng.bit_generator.state,
+                "history": self.history}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.opt.load_state_dict(state["opt"])
+        self.step = int(state["step"])
+        self.rng.bit_generator.state = state["rng"]
+        self.history = list(state.get("history", []))
+
+
+def designs_of(data: Mapping[str, Rollouts]) -> list[Design]:
+    return [data[n].design for n in sorted(data)]
