@@ -6,7 +6,10 @@ and base, build module states) and through bare PyBullet on the same world
 (velocity targets + 20 ``stepSimulation`` calls, nothing read back), the
 same smooth random actions from the same reset. Blocks alternate and the
 fastest of several repeats counts, since other processes share the cores.
-Then ``collect`` with 1 and 2 workers on the same rollouts.
+Times are CPU seconds of this process (robust to other load). Then
+``collect`` with 1 and 2 workers on the same rollouts: wall-clock speed-up
+(which other processes on the cores eat into) and total CPU seconds (which
+shows what parallel running itself costs).
 
     .venv/bin/python bench/sim_throughput.py [--repeats 5] [--steps 100] [--plot docs/sim_throughput.png]
 
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -31,25 +35,25 @@ from sim_backend.rollouts import collect, smooth_random_actions
 
 def _env_block(env: ModularEnv, actions: np.ndarray) -> float:
     env.reset(seed=0)
-    start = time.perf_counter()
+    start = time.process_time()
     for u in actions:
         env.step(u)
-    return time.perf_counter() - start
+    return time.process_time() - start
 
 
 def _bare_block(env: ModularEnv, actions: np.ndarray) -> float:
     """The same world stepped with PyBullet calls only (same control law, nothing read back)."""
     env.reset(seed=0)
-    c, b, idx = env.client, env.body_id, env._j.index
-    targets = (np.clip(actions, -1, 1) * env._j.vmax).tolist()
-    forces = env._j.force.tolist()
+    c, b, idx = env.client, env.body_id, env.joint_indices
+    targets = (np.clip(actions, -1, 1) * env.vmax).tolist()
+    forces = env.force_limit.tolist()
     substeps = env.config.substeps
-    start = time.perf_counter()
+    start = time.process_time()
     for v in targets:
         p.setJointMotorControlArray(b, idx, p.VELOCITY_CONTROL, targetVelocities=v, forces=forces, physicsClientId=c)
         for _ in range(substeps):
             p.stepSimulation(physicsClientId=c)
-    return time.perf_counter() - start
+    return time.process_time() - start
 
 
 def step_rates(name: str, steps: int, repeats: int) -> tuple[float, float]:
@@ -63,15 +67,17 @@ def step_rates(name: str, steps: int, repeats: int) -> tuple[float, float]:
     return steps / min(env_t), steps / min(bare_t)
 
 
-def collect_speedup(designs: list[str], per_joint: int, steps: int) -> tuple[float, float]:
-    """Wall time of ``collect`` with 1 worker and with 2 workers."""
-    times = []
-    for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as out:
-            start = time.perf_counter()
-            collect(designs, per_joint, out, workers=workers, seed=0, T=steps, show_progress=False)
-            times.append(time.perf_counter() - start)
-    return times[0], times[1]
+def _cpu_seconds() -> float:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def collect_timing(designs: list[str], per_joint: int, steps: int, workers: int) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process and its workers) of one ``collect``."""
+    with tempfile.TemporaryDirectory() as out:
+        wall, cpu = time.perf_counter(), _cpu_seconds()
+        collect(designs, per_joint, out, workers=workers, seed=0, T=steps, show_progress=False)
+        return time.perf_counter() - wall, _cpu_seconds() - cpu
 
 
 def _plot(rates: dict[str, tuple[float, float]], path: Path) -> None:
@@ -109,10 +115,15 @@ def main() -> None:
         over = bare_rate / env_rate - 1
         print(f"{name:8} {env_rate:12.1f} {bare_rate:13.1f} {env_rate / bare_rate:9.3f} {over:9.1%}")
     designs = ["wnwwnw", "llllll"]
-    t1, t2 = collect_speedup(designs, args.collect_per_joint, 100)
     n = sum(Design.from_name(d).num_joints for d in designs) * args.collect_per_joint
-    print(f"collect {n} rollouts x 100 steps of {'+'.join(designs)}: 1 worker {t1:.1f} s, 2 workers {t2:.1f} s")
-    print(f"collect speed-up, 2 workers over 1: {t1 / t2:.2f}x")
+    print(f"collect {n} rollouts x 100 steps of {'+'.join(designs)}:")
+    timing = {}
+    for workers in (1, 2):
+        load = os.getloadavg()[0]
+        wall, cpu = timing[workers] = collect_timing(designs, args.collect_per_joint, 100, workers)
+        print(f"  {workers} worker(s): wall {wall:6.1f} s  CPU {cpu:6.1f} s  load average at start {load:.2f}")
+    print(f"collect speed-up, 2 workers over 1 (wall): {timing[1][0] / timing[2][0]:.2f}x")
+    print(f"CPU seconds, 2 workers / 1 worker (parallel overhead): {timing[2][1] / timing[1][1]:.2f}")
     print(f"load average after: {os.getloadavg()[0]:.2f} (other processes share the cores)")
     if args.plot:
         _plot(rates, args.plot)

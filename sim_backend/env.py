@@ -219,6 +219,21 @@ class ModularEnv:
         return self._steps * self.dt
 
     @property
+    def vmax(self) -> np.ndarray:
+        """Per-joint maximum speed [rad/s] (action 1 = this velocity target)."""
+        return self._j.vmax.copy()
+
+    @property
+    def force_limit(self) -> np.ndarray:
+        """Per-joint velocity-control force limit [Nm] (force_scale x effort)."""
+        return self._j.force.copy()
+
+    @property
+    def joint_indices(self) -> list[int]:
+        """PyBullet joint indices in ``Design.joint_names()`` order."""
+        return list(self._j.index)
+
+    @property
     def client(self) -> int:
         """The PyBullet client id of this env's world."""
         return self._client

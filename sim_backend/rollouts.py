@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
 from sim_backend.env import ModularEnv, SimConfig, state_slices
 
@@ -146,7 +147,10 @@ def design_file(out_dir: Path, design: Design) -> Path:
 
 
 def _as_design(d: str | Design) -> Design:
-    return d if isinstance(d, Design) else Design.parse(d)
+    design = d if isinstance(d, Design) else Design.parse(d)
+    if design.catalog != DEFAULT_CATALOG:
+        raise ValueError(f"collect runs designs of the default catalog only (workers rebuild them from JSON): {design}")
+    return design
 
 
 def collect(

@@ -101,6 +101,8 @@ class LinkSpec:
     """Explicit principal inertia (diag) [kg m^2] overriding the one computed from the shapes."""
     com: Vec3 | None = None
     """Explicit centre of mass [m] overriding the one computed from the shapes."""
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+    """Orientation of this link's frame at joint angle 0, in the parent link frame [rad]."""
 
 
 def _body_template(g: Mapping[str, float], mass: float) -> tuple[LinkSpec, ...]:
@@ -137,10 +139,15 @@ def _leg_template(g: Mapping[str, float], mass: float) -> tuple[LinkSpec, ...]:
 def _wheel_template(g: Mapping[str, float], mass: float) -> tuple[LinkSpec, ...]:
     out, down = g["arm_out"], g["arm_down"]
     bracket = (Shape("box", (0.03, out, down), (0.0, out / 2, -down / 2), mass=mass, collide=False),)
-    wheel = (Shape("cylinder", (g["radius"], g["width"]), rpy=(math.pi / 2, 0.0, 0.0), mass=g["wheel_mass"]),)
+    # The wheel's own z axis is the axle (module +y, outward, at steer 0), so its
+    # anisotropic friction reads (in-plane x, in-plane y, axial z) whatever the drive angle.
+    wheel = (Shape("cylinder", (g["radius"], g["width"]), mass=g["wheel_mass"]),)
     return (
         LinkSpec("bracket", "steer", None, axis=(0.0, 0.0, 1.0), shapes=bracket),
-        LinkSpec("wheel", "drive", "bracket", (0.0, out, -down), (0.0, 1.0, 0.0), wheel, friction="lateral"),
+        LinkSpec(
+            "wheel", "drive", "bracket", (0.0, out, -down), (0.0, 0.0, 1.0), wheel,
+            friction="lateral", rpy=(-math.pi / 2, 0.0, 0.0),
+        ),
     )
 
 
@@ -294,10 +301,11 @@ class _Builder:
                 root_link = name
                 continue
             if spec.parent is None:
-                parent, xyz, rpy = mount, _add(port_xyz, _rotz(spec.origin, port_yaw)), (0.0, 0.0, port_yaw)
+                r, pitch, y = spec.rpy  # Rz(port yaw) Rz(y) Ry(pitch) Rx(r): the yaws add
+                parent, xyz, rpy = mount, _add(port_xyz, _rotz(spec.origin, port_yaw)), (r, pitch, y + port_yaw)
                 root_link = root_link or name
             else:
-                parent, xyz, rpy = link_name(node.uid, spec.parent), spec.origin, (0.0, 0.0, 0.0)
+                parent, xyz, rpy = link_name(node.uid, spec.parent), spec.origin, spec.rpy
             self.lines.append(_joint_xml(mtype, node.uid, spec, str(parent), name, xyz, rpy))
         return root_link
 
