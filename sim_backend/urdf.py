@@ -257,7 +257,7 @@ def _physical_inertia(diag: np.ndarray) -> np.ndarray:
 
 
 def _f(v: tuple[float, ...] | list[float]) -> str:
-    return " ".join(f"{x:.6g}" for x in v)
+    return " ".join(f"{x:.9g}" for x in v)
 
 
 def _geometry_xml(s: Shape) -> str:

@@ -213,3 +213,61 @@ def test_actions_are_clipped_and_checked() -> None:
         with pytest.raises(SimError, match="8 entries"):
             env.step(np.zeros(3))
     assert env.dt == pytest.approx(1 / 12)
+
+
+def _link_frame(env: ModularEnv, link: str) -> tuple[np.ndarray, np.ndarray]:
+    c, b = env.client, env.body_id
+    names = {p.getJointInfo(b, i, physicsClientId=c)[12].decode(): i for i in range(p.getNumJoints(b, physicsClientId=c))}
+    state = p.getLinkState(b, names[link], computeForwardKinematics=True, physicsClientId=c)
+    return np.array(state[4]), np.array(p.getMatrixFromQuaternion(state[5])).reshape(3, 3)
+
+
+def _pose_body(env: ModularEnv, joints: dict[str, float]) -> None:
+    """Body at the origin, level, 1 m up; the named joints set, the others nominal."""
+    states = env.module_states()
+    base = np.zeros(12)
+    base[2] = 1.0
+    flat = np.concatenate([base, *states[1:]])
+    for k, s in enumerate(env.state_slices[1:], start=1):
+        mtype = env.design.catalog[env.design.modules[k].type]
+        uid = env.design.modules[k].uid
+        angles = [j for j in mtype.joints if not j.continuous]
+        for a, j in enumerate(angles):
+            flat[s.start + a] = joints.get(f"{uid}.{j.name}", j.nominal)
+    env.set_state([flat[s] for s in env.state_slices])
+
+
+def test_leg_kinematics_follow_the_catalog_conventions() -> None:
+    design = Design.from_name("llllll")
+    port = design.catalog["body"].ports[0]
+    leg = design.catalog["leg"]
+    l1, l2 = leg.geometry["link1"], leg.geometry["link2"]
+    outward = np.array([math.cos(port.yaw + math.pi / 2), math.sin(port.yaw + math.pi / 2), 0.0])
+    hip = np.array([*port.xyz[:2], port.xyz[2] + 1.0])
+
+    def foot(**angles: float) -> np.ndarray:
+        _pose_body(env, {f"p1.{k}": v for k, v in angles.items()})
+        origin, rot = _link_frame(env, "p1.link2")
+        return np.asarray(origin + rot @ np.array([l2, 0.0, 0.0]))
+
+    with ModularEnv(design) as env:
+        env.reset(seed=0)
+        np.testing.assert_allclose(foot(), hip + l1 * outward - [0, 0, l2], atol=1e-6)  # nominal stance
+        assert foot(shoulder=0.5)[2] > foot()[2] + 0.1  # positive shoulder lifts the leg
+        assert foot(elbow=2.0) @ outward < foot() @ outward - 0.1  # a larger elbow folds it back
+        tangential = np.array([outward[1], -outward[0], 0.0])  # module +x
+        assert foot(base=math.pi / 3) @ tangential > 0.1  # base < pi/2 swings it toward module +x
+
+
+def test_wheel_axle_points_outward_and_positive_steer_turns_it_counterclockwise() -> None:
+    design = Design.from_name("wnwwnw")
+    with ModularEnv(design) as env:
+        env.reset(seed=0)
+        for m in design.modules[1:]:
+            yaw = design.catalog["body"].ports[m.port - 1].yaw  # type: ignore[operator]
+            for steer in (0.0, 0.5):
+                _pose_body(env, {f"{m.uid}.steer": steer})
+                _, rot = _link_frame(env, f"{m.uid}.wheel")
+                axle = rot[:, 2]  # the drive axis: the wheel's z
+                heading = yaw + math.pi / 2 + steer
+                np.testing.assert_allclose(axle, [math.cos(heading), math.sin(heading), 0.0], atol=1e-6)
