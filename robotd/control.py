@@ -1,0 +1,341 @@
+"""The control loop and its state machine.
+
+States: DISCOVERING -> READY (design known, policy built, actuators idle)
+-> ACTIVE (enabled) -> SAFE_STOP (fault or E-stop, latched) -> READY after
+reset. Any design change zeroes the commands at once, leaves ACTIVE,
+rebuilds the policy for the new design from the same weights and waits for
+a new enable: a goal with ``enable`` set that follows one without it (or
+no fresh goal at all) since the robot became READY.
+
+One :meth:`Controller.tick`: read feedback -> policy inputs from the
+*previous* tick's feedback (the policy was trained with one step of
+latency) and the latest valid goal -> policy -> clamp to the joint limits,
+reject non-finite -> write -> hand a :class:`TickRecord` to the telemetry
+sink (which must not block). A goal that is stale, absent or not enabled
+gives a zero command (zero velocity set points and torques). On any fault
+the command is zeroed first, then the fault is reported.
+
+The controller is not thread-safe: one thread (the daemon's loop, or a
+test) calls every method. :mod:`robotd.daemon` runs it on a timer.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from modules_hw.backend import Backend, BackendFault, Feedback, JointCommand
+from modules_hw.design import Design
+from policy import layouts
+from policy.goals import velocity_to_displacement
+from robotd.messages import Goal, MessageError
+from robotd.observation import ObservationBuilder
+from robotd.policy_source import CheckpointError, DesignPolicy, PolicySource
+from robotd.timing import TimingStats
+
+__all__ = ["State", "ControlSettings", "Event", "TickRecord", "Controller"]
+
+
+class State(enum.StrEnum):
+    DISCOVERING = "DISCOVERING"
+    READY = "READY"
+    ACTIVE = "ACTIVE"
+    SAFE_STOP = "SAFE_STOP"
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """Limits and timeouts of the control loop."""
+
+    goal_timeout: float = 0.5
+    """A goal older than this [s] is stale: zero command."""
+    velocity_scale: float = 1.0
+    """Fraction of each joint's vmax the commanded velocity is clamped to (0-1]."""
+    torque_scale: float = 1.0
+    """Fraction of each joint's effort the feed-forward torque is clamped to (0-1]."""
+
+    def __post_init__(self) -> None:
+        if self.goal_timeout <= 0:
+            raise ValueError("goal_timeout must be positive")
+        if not (0 < self.velocity_scale <= 1 and 0 < self.torque_scale <= 1):
+            raise ValueError("velocity_scale and torque_scale must lie in (0, 1]")
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something the operator should know: a state change, a module joined or left, a fault."""
+
+    kind: str
+    """Short tag: ``state``, ``design``, ``fault``, ``goal_rejected``, ``module_joined``, ..."""
+    message: str
+    level: str = "INFO"
+    """``INFO``, ``WARN`` or ``ERROR``."""
+    data: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """Everything one tick did, for telemetry (arrays are copies)."""
+
+    tick: int
+    time: float
+    state: State
+    design: Design | None
+    feedback: Feedback | None
+    command: JointCommand | None
+    goal: np.ndarray
+    """(vx, vy, wz) actually given to the policy (zero when not valid)."""
+    goal_valid: bool
+    work_s: float
+    """Time the tick took [s], including the backend's read and write."""
+    backend_s: float
+    """Part of ``work_s`` spent inside the backend's read and write [s] (the plant in sim)."""
+    deadline_misses: int = 0
+    """Deadline misses so far."""
+
+
+class Controller:
+    """The state machine plus one tick of the loop; see the module docstring."""
+
+    def __init__(
+        self,
+        backend: Backend,
+        policy: PolicySource,
+        settings: ControlSettings = ControlSettings(),
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        sink: Callable[[TickRecord], object] | None = None,
+    ) -> None:
+        self.backend = backend
+        self.policy_source = policy
+        self.settings = settings
+        self.clock = clock
+        self.sink = sink
+        self.state = State.DISCOVERING
+        self.design: Design | None = None
+        self.events: list[Event] = []
+        """Events not yet collected by :meth:`drain_events`."""
+        self.timing = TimingStats(policy.dt)
+        self.ticks = 0
+        self._policy: DesignPolicy | None = None
+        self._obs: ObservationBuilder | None = None
+        self._prev: Feedback | None = None
+        self._goal: Goal | None = None
+        self._goal_at = -math.inf
+        self._armed = False
+        self._configured = False
+        self._active_backend = False
+        self._transports: Mapping[str, Mapping[str, Any]] | None = None
+        self._limits = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+
+    # -- events ---------------------------------------------------------------------
+
+    def _emit(self, kind: str, message: str, level: str = "INFO", **data: Any) -> None:
+        self.events.append(Event(kind, message, level, data))
+
+    def drain_events(self) -> list[Event]:
+        out, self.events = self.events, []
+        return out
+
+    def _set_state(self, state: State, why: str) -> None:
+        if state != self.state:
+            old, self.state = self.state, state
+            self._emit("state", f"{old} -> {state}: {why}", state=str(state), previous=str(old))
+
+    # -- operator inputs ------------------------------------------------------------
+
+    def set_goal(self, goal: Goal) -> None:
+        """A goal arrived (now, by ``clock``). Goals beyond the policy's limits are rejected."""
+        lim = self.policy_source.limits
+        try:
+            goal.check_limits(lim.max_speed, lim.max_yaw_rate)
+        except MessageError as exc:
+            self._emit("goal_rejected", f"goal rejected: {exc}", "WARN", seq=goal.seq)
+            return
+        self._goal, self._goal_at = goal, self.clock()
+
+    def _valid_goal(self) -> Goal | None:
+        goal = self._goal
+        if goal is None or not goal.enable or self.clock() - self._goal_at > self.settings.goal_timeout:
+            return None
+        return goal
+
+    def estop(self, source: str = "") -> None:
+        """Latch SAFE_STOP with zero commands; only :meth:`reset` leaves it."""
+        self._zero_and_idle()
+        self._set_state(State.SAFE_STOP, f"E-stop{' from ' + source if source else ''}")
+
+    def reset(self) -> None:
+        """Leave SAFE_STOP: READY again (re-configuring the backend) or DISCOVERING without a design."""
+        if self.state != State.SAFE_STOP:
+            return
+        if self.design is None:
+            self._set_state(State.DISCOVERING, "reset without a design")
+            return
+        if self._configure(self.design, self._transports):
+            self._set_state(State.READY, "reset")
+
+    # -- design changes -------------------------------------------------------------
+
+    def set_design(self, design: Design | None, transports: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+        """A new design graph (None: no body). Zero at once, rebuild, wait for a new enable."""
+        if design == self.design and transports == self._transports:
+            return
+        self._zero_and_idle()
+        old = self.design.label() if self.design else None
+        self.design, self._transports = design, transports
+        self._policy = self._obs = None
+        self._prev = None
+        if design is None:
+            self._emit("design", f"design lost (was {old})", "WARN", design=None)
+            if self.state != State.SAFE_STOP:
+                self._set_state(State.DISCOVERING, "no body present")
+            return
+        self._emit("design", f"design {design.label()} ({len(design.modules)} modules)", design=design.label())
+        try:
+            self._policy = self.policy_source.for_design(design)
+        except CheckpointError as exc:
+            self._emit("fault", f"policy refuses design {design.label()}: {exc}", "ERROR")
+            self._set_state(State.DISCOVERING if self.state != State.SAFE_STOP else State.SAFE_STOP,
+                            "no policy for this design")
+            return
+        self._obs = ObservationBuilder(design)
+        lower, upper, vmax, effort = layouts.joint_limits(design)
+        self._limits = (lower, upper, vmax * self.settings.velocity_scale, effort * self.settings.torque_scale)
+        if self.state == State.SAFE_STOP:
+            return  # stays latched; reset configures the backend
+        if self._configure(design, transports):
+            self._set_state(State.READY, f"design {design.label()} ready")
+
+    def _configure(self, design: Design, transports: Mapping[str, Mapping[str, Any]] | None) -> bool:
+        self._armed = False
+        try:
+            self.backend.configure(design, transports)
+        except BackendFault as exc:
+            self._configured = False
+            self._fault(f"backend cannot configure {design.label()}: {exc}")
+            return False
+        self._configured = True
+        return True
+
+    # -- faults ---------------------------------------------------------------------
+
+    def _zero_and_idle(self) -> None:
+        """Zero command and idle actuators; a fault here is reported, never hidden."""
+        if not self._configured:
+            return
+        try:
+            if self.design is not None and self._active_backend:
+                self.backend.write(JointCommand.zeros(self.design.num_joints))
+        except BackendFault as exc:
+            self._emit("fault", f"zero command failed: {exc}", "ERROR")
+        finally:
+            self._active_backend = False
+            try:
+                self.backend.deactivate()
+            except BackendFault as exc:
+                self._emit("fault", f"deactivate failed: {exc}", "ERROR")
+
+    def _fault(self, message: str) -> None:
+        self._zero_and_idle()
+        self._emit("fault", message, "ERROR")
+        self._set_state(State.SAFE_STOP, message)
+
+    # -- the tick -------------------------------------------------------------------
+
+    def tick(self, lateness: float = 0.0) -> TickRecord:
+        """One control step; ``lateness`` [s]: how late the runner started it (for the deadline count)."""
+        start = time.perf_counter()
+        self.ticks += 1
+        goal = self._valid_goal()
+        self._arming(goal)
+        feedback, command, backend_s, used = self._step(goal)
+        work = time.perf_counter() - start
+        self.timing.record(work, lateness)
+        record = TickRecord(
+            self.ticks, self.clock(), self.state, self.design, feedback, command,
+            used, goal is not None and self.state == State.ACTIVE, work, backend_s, self.timing.misses,
+        )
+        if self.sink is not None:
+            self.sink(record)
+        return record
+
+    def _arming(self, goal: Goal | None) -> None:
+        """READY -> ACTIVE on an enable edge; activation faults latch SAFE_STOP."""
+        if self.state != State.READY:
+            return
+        if goal is None:
+            self._armed = True
+            return
+        if not self._armed:
+            return
+        try:
+            self.backend.activate()
+        except BackendFault as exc:
+            self._fault(f"backend cannot activate: {exc}")
+            return
+        self._active_backend = True
+        self._set_state(State.ACTIVE, "enabled by the operator")
+
+    def _step(self, goal: Goal | None) -> tuple[Feedback | None, JointCommand | None, float, np.ndarray]:
+        zero_goal = np.zeros(3)
+        if self.state in (State.DISCOVERING, State.SAFE_STOP) or self.design is None or not self._configured:
+            return None, None, 0.0, zero_goal
+        t0 = time.perf_counter()
+        try:
+            feedback = self.backend.read()
+        except BackendFault as exc:
+            self._fault(f"feedback: {exc}")
+            return None, None, time.perf_counter() - t0, zero_goal
+        t_read = time.perf_counter() - t0
+        command, used = self._command(feedback, goal)
+        if command is None:
+            return feedback, None, t_read, zero_goal
+        t1 = time.perf_counter()
+        try:
+            sent = self.backend.write(command)
+        except BackendFault as exc:
+            self._fault(f"write: {exc}")
+            return feedback, None, t_read + time.perf_counter() - t1, zero_goal
+        return feedback, sent, t_read + time.perf_counter() - t1, used
+
+    def _command(self, feedback: Feedback, goal: Goal | None) -> tuple[JointCommand | None, np.ndarray]:
+        """The command for this tick (None after a fault) and the goal velocity it used."""
+        assert self.design is not None and self._obs is not None and self._policy is not None
+        previous, self._prev = self._prev if self._prev is not None else feedback, feedback
+        zero = JointCommand.zeros(self.design.num_joints)
+        if self.state != State.ACTIVE or goal is None:
+            return zero, np.zeros(3)
+        velocity = np.array([goal.vx, goal.vy, goal.wz])
+        inputs = self._obs.build(previous, velocity_to_displacement(velocity, self.policy_source.limits))
+        if not self._obs.is_finite(inputs):
+            self._fault("non-finite feedback (joint or IMU readings)")
+            return None, velocity
+        outputs = self._policy(inputs)
+        command = self._to_command(outputs, feedback.position)
+        if command is None:
+            self._fault("the policy produced non-finite outputs")
+            return None, velocity
+        return command, velocity
+
+    def _to_command(self, outputs: list[np.ndarray], position: np.ndarray) -> JointCommand | None:
+        """Policy outputs -> joint command clamped to vmax / effort; no push past a position limit."""
+        assert self.design is not None
+        vels, taus = [np.zeros(0)], [np.zeros(0)]
+        for node, out in zip(self.design.modules, outputs, strict=True):
+            if not np.all(np.isfinite(out)):
+                return None
+            v, t = layouts.split_policy_output(self.design.catalog[node.type], out)
+            vels.append(v)
+            taus.append(t)
+        lower, upper, vmax, effort = self._limits
+        vel = np.clip(np.concatenate(vels), -vmax, vmax)
+        vel = np.where(((position >= upper) & (vel > 0)) | ((position <= lower) & (vel < 0)), 0.0, vel)
+        tau = np.clip(np.concatenate(taus), -effort, effort)
+        return JointCommand(vel, tau)

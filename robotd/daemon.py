@@ -1,0 +1,257 @@
+"""The daemon: Zenoh router, discovery, goals and E-stop, the control loop, status, telemetry.
+
+Everything runs on one loop thread. Zenoh callbacks only put items into
+the daemon's inbox; the loop thread takes them out between ticks
+(:meth:`Daemon.service`), so discovery, goals and E-stops are handled
+promptly without ever blocking a tick on the network. Each tick
+(:meth:`Daemon.step`) runs the controller and publishes its events as
+:class:`~robotd.messages.Status` on ``robotd/<robot>/status``.
+
+``Daemon.run`` paces ticks to the policy's dt on the monotonic clock;
+tests and the lock-step simulation call ``step`` directly.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any
+
+import zenoh
+
+from modules_hw.backend import Backend
+from modules_hw.catalog import DEFAULT_CATALOG, Catalog
+from robotd.control import Controller, ControlSettings, Event, State, TickRecord
+from robotd.discovery import Discovery, InfoReply, QueryDone, TokenChange
+from robotd.messages import EStop, Goal, MessageError, Status, estop_key, goal_key, status_key
+from robotd.policy_source import PolicySource
+from robotd.telemetry import Telemetry, sim_link_boxes
+from robotd.zenoh_config import ZenohSettings, router_config
+
+__all__ = ["DaemonSettings", "Daemon"]
+
+log = logging.getLogger(__name__)
+_LEVELS = {"INFO": logging.INFO, "WARN": logging.WARNING, "ERROR": logging.ERROR}
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    """Everything the daemon needs besides its backend and policy."""
+
+    robot: str = "r1"
+    """Robot name: the ``<robot>`` in ``robotd/<robot>/...``."""
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    """Zenoh session of the daemon (router by default)."""
+    control: ControlSettings = field(default_factory=ControlSettings)
+    """Control-loop limits and timeouts."""
+    status_period: float = 1.0
+    """Seconds between periodic status messages."""
+    settle: float = 0.25
+    """Longest wait [s] for info queries in flight before a changed design is applied anyway."""
+    query_timeout: float = 0.5
+    """How long a module has to answer its info query [s]."""
+    poses_every: int = 3
+    """Log link poses for the 3D view every this many ticks (sim only; 0: never)."""
+
+
+@dataclass(frozen=True)
+class _RawGoal:
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class _RawEStop:
+    payload: bytes
+
+
+class Daemon:
+    """See the module docstring. Use as a context manager or call ``open`` / ``close``."""
+
+    def __init__(
+        self,
+        settings: DaemonSettings,
+        backend: Backend,
+        policy: PolicySource,
+        telemetry: Telemetry | None = None,
+        catalog: Catalog = DEFAULT_CATALOG,
+    ) -> None:
+        self.settings = settings
+        self.telemetry = telemetry
+        self.catalog = catalog
+        self.controller = Controller(backend, policy, settings.control,
+                                     sink=telemetry.submit if telemetry else None)
+        self.inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.session: zenoh.Session | None = None
+        self.discovery: Discovery | None = None
+        self.events: list[Event] = []
+        """Every event so far (the demo summarises them)."""
+        self.ready_at: float | None = None
+        """Monotonic time the daemon last entered READY."""
+        self._declared: list[Any] = []
+        self._dirty_since: float | None = None
+        self._last_status = 0.0
+        self._bad_inputs = 0
+
+    # -- lifecycle ------------------------------------------------------------------
+
+    def open(self) -> Daemon:
+        s = self.settings
+        self.session = zenoh.open(router_config(s.zenoh))
+        inbox = self.inbox
+        self._declared = [
+            self.session.declare_subscriber(goal_key(s.robot), lambda x: inbox.put(_RawGoal(x.payload.to_bytes()))),
+            self.session.declare_subscriber(estop_key(s.robot), lambda x: inbox.put(_RawEStop(x.payload.to_bytes()))),
+        ]
+        self.discovery = Discovery(self.session, s.robot, inbox, catalog=self.catalog, query_timeout=s.query_timeout)
+        self.discovery.start()
+        self._publish(Status(State.DISCOVERING.value, event="daemon started"))
+        return self
+
+    def close(self) -> None:
+        """Zero and idle the actuators, close Zenoh and the backend (telemetry is the caller's)."""
+        self.controller.set_design(None)
+        self._flush_events()
+        if self.discovery is not None:
+            self.discovery.close()
+        for entity in self._declared:
+            entity.undeclare()
+        self._declared = []
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        self.controller.backend.close()
+
+    def __enter__(self) -> Daemon:
+        return self.open()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @property
+    def state(self) -> State:
+        return self.controller.state
+
+    # -- the inbox --------------------------------------------------------------------
+
+    def service(self, until: float = 0.0) -> None:
+        """Handle inbox items until monotonic time ``until`` (0: only what is there now)."""
+        while True:
+            timeout = until - time.monotonic()
+            try:
+                item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
+            except queue.Empty:
+                self._apply_design()
+                return
+            self._handle(item)
+            if self.inbox.empty():
+                self._apply_design()
+                self._flush_events()
+
+    def _handle(self, item: object) -> None:
+        if isinstance(item, TokenChange | InfoReply | QueryDone):
+            assert self.discovery is not None
+            self._record(self.discovery.handle(item))
+            if self._dirty_since is None:
+                self._dirty_since = time.monotonic()
+        elif isinstance(item, _RawGoal):
+            try:
+                self.controller.set_goal(Goal.decode(item.payload))
+            except MessageError as exc:
+                self._bad_input(f"malformed goal ignored: {exc}")
+        elif isinstance(item, _RawEStop):
+            self._estop(item.payload)
+
+    def _estop(self, payload: bytes) -> None:
+        try:
+            msg = EStop.decode(payload)
+        except MessageError as exc:
+            # An E-stop that cannot be read is still an E-stop.
+            self.controller.estop("a malformed E-stop message")
+            self._bad_input(f"malformed E-stop treated as engage: {exc}")
+            return
+        if msg.engage:
+            self.controller.estop(msg.source)
+        else:
+            self.controller.reset()
+
+    def _bad_input(self, message: str) -> None:
+        self._bad_inputs += 1
+        if self._bad_inputs <= 10 or self._bad_inputs % 100 == 0:
+            self._record([Event("bad_input", f"{message} (#{self._bad_inputs})", "WARN")])
+
+    def _apply_design(self) -> None:
+        """Hand a changed design to the controller once no info query is in flight (or after ``settle``)."""
+        if self._dirty_since is None or self.discovery is None:
+            return
+        if self.discovery.busy and time.monotonic() - self._dirty_since < self.settings.settle:
+            return
+        self._dirty_since = None
+        design, transports = self.discovery.design()
+        self.controller.set_design(design, transports)
+        self._flush_events()
+
+    # -- ticks ----------------------------------------------------------------------------
+
+    def step(self, goal: Goal | None = None, lateness: float = 0.0) -> TickRecord:
+        """Service the inbox, optionally take an in-process goal, run one tick, publish its events."""
+        self.service(0.0)
+        if goal is not None:
+            self.controller.set_goal(goal)
+        record = self.controller.tick(lateness)
+        every = self.settings.poses_every
+        if self.telemetry is not None and every and record.tick % every == 0 and record.feedback is not None:
+            boxes = sim_link_boxes(self.controller.backend)
+            if boxes is not None:
+                self.telemetry.submit(boxes)
+        self._flush_events()
+        if time.monotonic() - self._last_status > self.settings.status_period:
+            self._publish(self._status("periodic"))
+        return record
+
+    def run(self, stop: threading.Event, max_ticks: int | None = None) -> None:
+        """Tick at the policy's dt until ``stop`` is set, servicing the inbox in between."""
+        period = self.controller.policy_source.dt
+        deadline = time.monotonic()
+        ticks = 0
+        while not stop.is_set() and (max_ticks is None or ticks < max_ticks):
+            lateness = max(0.0, time.monotonic() - deadline)
+            self.step(lateness=lateness)
+            ticks += 1
+            deadline += period
+            if time.monotonic() > deadline + period:
+                deadline = time.monotonic()  # far behind: skip rather than rush
+            self.service(deadline)
+
+    # -- events and status ------------------------------------------------------------
+
+    def _record(self, events: list[Event]) -> None:
+        self.controller.events.extend(events)
+
+    def _flush_events(self) -> None:
+        for event in self.controller.drain_events():
+            self.events.append(event)
+            log.log(_LEVELS.get(event.level, logging.INFO), "%s", event.message)
+            if event.kind == "state" and event.data.get("state") == State.READY.value:
+                self.ready_at = time.monotonic()
+            if self.telemetry is not None:
+                self.telemetry.submit(event)
+            self._publish(self._status(event.message, fault=event.message if event.level == "ERROR" else None,
+                                       kind=event.kind))
+
+    def _status(self, event: str, fault: str | None = None, kind: str = "periodic") -> Status:
+        c = self.controller
+        extra: dict[str, Any] = {"kind": kind, "timing": c.timing.summary()}
+        if self.telemetry is not None:
+            extra["telemetry_drops"] = self.telemetry.drops
+        return Status(c.state.value, c.design.label() if c.design else None, event, fault, extra=extra)
+
+    def _publish(self, status: Status) -> None:
+        self._last_status = time.monotonic()
+        if self.session is not None:
+            self.session.put(status_key(self.settings.robot), status.encode())

@@ -1,0 +1,241 @@
+"""Telemetry to Rerun: a bounded queue drained by a worker thread.
+
+The control loop calls :meth:`Telemetry.submit` (never blocks: when the
+queue is full the item is dropped and counted). The worker logs to one
+``rr.RecordingStream`` under ``robot/``:
+
+==================================  ==============================================
+``robot/design``                    design graph (GraphNodes + GraphEdges)
+``robot/joints/<uid>/<joint>/<q>``  ``position``, ``velocity``, ``velocity_cmd``,
+                                    ``torque_ff``, ``torque`` (Scalars)
+``robot/body/attitude/<a>``         ``roll``, ``pitch``, ``yaw`` [rad]
+``robot/body/rate/<a>``             ``wx``, ``wy``, ``wz`` body rates [rad/s]
+``robot/velocity/goal/<c>``         commanded ``vx``, ``vy``, ``wz`` (yaw frame)
+``robot/velocity/achieved/<c>``     achieved ``vx``, ``vy``, ``wz`` (where known)
+``robot/loop/<m>``                  ``work_ms``, ``deadline_misses``, ``telemetry_drops``
+``robot/state``                     state code (0 DISCOVERING .. 3 SAFE_STOP)
+``robot/events``                    TextLog: joins, leaves, state changes, faults
+``robot/world/links``               Boxes3D at the link poses (sim)
+==================================  ==============================================
+
+Timelines: ``tick`` (sequence) and ``time`` (the backend's clock).
+Sinks: a file (``save``), a viewer (``connect``), or a gRPC server (``serve``).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from modules_hw.design import Design
+from robotd.control import Event, State, TickRecord
+
+__all__ = ["TelemetrySettings", "Telemetry", "default_blueprint", "STATE_CODES", "LinkBoxes"]
+
+log = logging.getLogger(__name__)
+
+STATE_CODES = {State.DISCOVERING: 0, State.READY: 1, State.ACTIVE: 2, State.SAFE_STOP: 3}
+_JOINT_FIELDS = ("position", "velocity", "velocity_cmd", "torque_ff", "torque")
+_AXES = {"attitude": ("roll", "pitch", "yaw"), "rate": ("wx", "wy", "wz")}
+_VEL = ("vx", "vy", "wz")
+
+
+@dataclass(frozen=True)
+class TelemetrySettings:
+    """Where telemetry goes (any combination; none: telemetry off)."""
+
+    save: Path | None = None
+    """Write the recording to this .rrd file."""
+    connect: str | None = None
+    """Stream to a running viewer, e.g. ``rerun+http://127.0.0.1:9876/proxy``."""
+    serve: bool = False
+    """Serve the recording over gRPC (viewers connect to the printed URL)."""
+    queue_size: int = 256
+    """Items held for the worker before new ones are dropped."""
+    application_id: str = "robotd"
+
+    @property
+    def enabled(self) -> bool:
+        return self.save is not None or self.connect is not None or self.serve
+
+
+@dataclass(frozen=True)
+class LinkBoxes:
+    """Link poses for the 3D view: centres [N, 3], xyzw quaternions [N, 4], half sizes [N, 3]."""
+
+    centers: np.ndarray
+    quaternions: np.ndarray
+    half_sizes: np.ndarray
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """Design graph and 3D robot on the left, body / velocity / loop plots and events on the right."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.GraphView(origin="/robot/design", name="design"),
+                rrb.Spatial3DView(origin="/robot/world", name="robot"),
+                rrb.TextLogView(origin="/robot/events", name="events"),
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/robot/velocity", name="goal vs achieved velocity"),
+                rrb.TimeSeriesView(origin="/robot/body", name="body attitude and rate"),
+                rrb.TimeSeriesView(origin="/robot/joints", name="joints"),
+                rrb.TimeSeriesView(origin="/robot/loop", name="loop timing"),
+            ),
+            column_shares=[2, 3],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Telemetry:
+    """Non-blocking telemetry: ``submit`` from the loop, a worker logs to Rerun."""
+
+    def __init__(self, settings: TelemetrySettings, recording: rr.RecordingStream | None = None) -> None:
+        self.settings = settings
+        self.rec = recording or rr.RecordingStream(settings.application_id)
+        self.drops = 0
+        self.logged = 0
+        self.serve_url: str | None = None
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=settings.queue_size)
+        self._thread = threading.Thread(target=self._work, name="telemetry", daemon=True)
+        self._design_label: str | None = None
+        self._error: BaseException | None = None
+        self._open_sinks()
+        self._thread.start()
+
+    def _open_sinks(self) -> None:
+        s, bp = self.settings, default_blueprint()
+        if s.save is not None:
+            self.rec.save(s.save, default_blueprint=bp)
+        if s.connect is not None:
+            self.rec.connect_grpc(s.connect, default_blueprint=bp)
+        if s.serve:
+            self.serve_url = self.rec.serve_grpc(default_blueprint=bp)
+            log.warning("telemetry served at %s (open it with: rerun %s)", self.serve_url, self.serve_url)
+
+    # -- producer side (the control loop) ---------------------------------------------
+
+    def submit(self, item: TickRecord | Event | LinkBoxes) -> bool:
+        """Queue an item; drop and count it when the queue is full. Never blocks."""
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.drops += 1
+            return False
+        return True
+
+    # -- worker -----------------------------------------------------------------------
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                self._log(item)
+                self.logged += 1
+            except Exception as exc:  # reported by close(); the loop must not die silently
+                self._error = exc
+                log.exception("telemetry worker failed; telemetry stops")
+                return
+            finally:
+                self._queue.task_done()
+
+    def _log(self, item: TickRecord | Event | LinkBoxes) -> None:
+        if isinstance(item, TickRecord):
+            self._tick(item)
+        elif isinstance(item, Event):
+            self.rec.log("robot/events", rr.TextLog(item.message, level=item.level))
+        else:
+            self.rec.log("robot/world/links", rr.Boxes3D(centers=item.centers, half_sizes=item.half_sizes,
+                                                         quaternions=item.quaternions))
+
+    def _tick(self, r: TickRecord) -> None:
+        rec = self.rec
+        rec.set_time("tick", sequence=r.tick)
+        rec.set_time("time", duration=r.time)
+        if r.design is not None and r.design.label() != self._design_label:
+            self._log_design(r.design)
+        rec.log("robot/state", rr.Scalars(STATE_CODES[r.state]))
+        rec.log("robot/loop/work_ms", rr.Scalars(1e3 * r.work_s))
+        rec.log("robot/loop/deadline_misses", rr.Scalars(r.deadline_misses))
+        rec.log("robot/loop/telemetry_drops", rr.Scalars(self.drops))
+        for k, name in enumerate(_VEL):
+            rec.log(f"robot/velocity/goal/{name}", rr.Scalars(r.goal[k]))
+        fb = r.feedback
+        if fb is None or r.design is None:
+            return
+        for group, names in _AXES.items():
+            values = fb.imu.rpy if group == "attitude" else fb.imu.gyro
+            for name, value in zip(names, values, strict=True):
+                rec.log(f"robot/body/{group}/{name}", rr.Scalars(float(value)))
+        if fb.base_state is not None:
+            self._log_achieved(fb.base_state)
+        self._log_joints(r)
+
+    def _log_achieved(self, base: np.ndarray) -> None:
+        c, s = np.cos(base[5]), np.sin(base[5])
+        achieved = (c * base[6] + s * base[7], -s * base[6] + c * base[7], base[11])
+        for name, value in zip(_VEL, achieved, strict=True):
+            self.rec.log(f"robot/velocity/achieved/{name}", rr.Scalars(float(value)))
+
+    def _log_joints(self, r: TickRecord) -> None:
+        assert r.feedback is not None and r.design is not None
+        fb, cmd = r.feedback, r.command
+        zeros = np.zeros_like(fb.position)
+        columns = (fb.position, fb.velocity, cmd.velocity if cmd else zeros, cmd.torque if cmd else zeros, fb.torque)
+        for j, name in enumerate(r.design.joint_names()):
+            path = "robot/joints/" + name.replace(".", "/")
+            for field_name, values in zip(_JOINT_FIELDS, columns, strict=True):
+                self.rec.log(f"{path}/{field_name}", rr.Scalars(float(values[j])))
+
+    def _log_design(self, design: Design) -> None:
+        self._design_label = design.label()
+        ids = [m.uid for m in design.modules]
+        labels = [f"{m.uid} ({m.type})" for m in design.modules]
+        self.rec.log("robot/design", rr.GraphNodes(ids, labels=labels))
+        edges = [(ids[p], ids[c]) for p, c, _ in design.edges()]
+        self.rec.log("robot/design", rr.GraphEdges(edges, graph_type="directed"))
+
+    # -- shutdown ---------------------------------------------------------------------
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Drain the queue, flush the sinks; raises if the worker failed."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join(timeout)
+        self.rec.flush()
+        if self.settings.save is not None:
+            self.rec.disconnect()
+        if self._error is not None:
+            raise RuntimeError(f"telemetry failed: {self._error}") from self._error
+
+
+def sim_link_boxes(backend: object) -> LinkBoxes | None:
+    """World-aligned boxes around each link of a PyBullet-backed robot; None for other backends.
+
+    Duck-typed on ``backend.env.body_id`` / ``backend.env.client`` so the
+    daemon needs no knowledge of the sim backend. Call it on the loop thread
+    (PyBullet is not thread-safe).
+    """
+    env = getattr(backend, "_env", None)
+    body, client = getattr(env, "body_id", None), getattr(env, "client", None)
+    if body is None or client is None:
+        return None
+    import pybullet as p
+
+    links = range(-1, p.getNumJoints(body, physicsClientId=client))
+    boxes = np.array([p.getAABB(body, i, physicsClientId=client) for i in links], dtype=float)
+    lo, hi = boxes[:, 0, :], boxes[:, 1, :]
+    quats = np.tile([0.0, 0.0, 0.0, 1.0], (len(boxes), 1))
+    return LinkBoxes((lo + hi) / 2, quats, (hi - lo) / 2)
