@@ -93,7 +93,7 @@ def _plot(rates: dict[str, tuple[float, float]], path: Path) -> None:
     ax.bar(x + 0.2, [rates[n][0] for n in names], 0.4, label="ModularEnv.step")
     ax.set_xticks(x, names)
     ax.set_ylabel("control steps / s (one core)")
-    ax.set_title("Simulation throughput (20 physics steps per control step)")
+    ax.set_title("Control steps (20 physics steps each), CPU time", fontsize=10)
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
