@@ -76,6 +76,8 @@ class SimConfig:
     """Terminate when |roll| or |pitch| exceeds this [rad]."""
     gravity: float = 9.81
     """Gravitational acceleration [m/s^2]."""
+    self_collision: bool = True
+    """Links of the robot collide with each other (parent/child pairs never do)."""
     visual_shapes: bool = False
     """Load the URDF's visual shapes (only a GUI or camera images need them; loading is 3x slower)."""
 
@@ -190,6 +192,8 @@ class ModularEnv:
         p.changeDynamics(self.ground_id, -1, lateralFriction=self.design.catalog.ground_friction, physicsClientId=c)
         self.urdf_path = design_urdf_path(self.design)
         flags = URDF_FLAGS if cfg.visual_shapes else URDF_FLAGS | p.URDF_IGNORE_VISUAL_SHAPES
+        if not cfg.self_collision:
+            flags &= ~(p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT)
         self.body_id = p.loadURDF(str(self.urdf_path), [0, 0, cfg.drop_height], flags=flags, physicsClientId=c)
         by_name = {
             p.getJointInfo(self.body_id, i, physicsClientId=c)[1].decode(): i

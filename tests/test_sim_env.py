@@ -271,3 +271,18 @@ def test_wheel_axle_points_outward_and_positive_steer_turns_it_counterclockwise(
                 axle = rot[:, 2]  # the drive axis: the wheel's z
                 heading = yaw + math.pi / 2 + steer
                 np.testing.assert_allclose(axle, [math.cos(heading), math.sin(heading), 0.0], atol=1e-6)
+
+
+def test_neighbouring_wheels_collide_unless_self_collision_is_off() -> None:
+    from sim_backend.env import SimConfig
+
+    def front_pair_touches(cfg: SimConfig) -> bool:
+        with ModularEnv(Design.from_name("wnwwnw"), config=cfg) as env:
+            env.reset(seed=0)
+            inward = 0.4  # p1 and p6 (30 and 330 degrees) steered toward each other
+            _pose_body(env, {"p1.steer": -inward, "p3.steer": inward, "p4.steer": -inward, "p6.steer": inward})
+            p.performCollisionDetection(physicsClientId=env.client)
+            return bool(p.getContactPoints(env.body_id, env.body_id, physicsClientId=env.client))
+
+    assert front_pair_touches(SimConfig())
+    assert not front_pair_touches(SimConfig(self_collision=False))
