@@ -83,6 +83,16 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
+def run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:
+    """Apply an :func:`mlp` with functional calls (skips per-module call overhead at small batch)."""
+    for layer in seq:
+        if isinstance(layer, nn.Linear):
+            x = F.linear(x, layer.weight, layer.bias)
+        else:
+            x = torch.relu(x)
+    return x
+
+
 def soft_clamp(x: Tensor, lo: float, hi: float) -> Tensor:
     """Smoothly clamp to [lo, hi] (softplus on both sides, gradient never zero)."""
     x = hi - F.softplus(hi - x)
@@ -105,15 +115,15 @@ class TypeNet(nn.Module):
 
     def messages(self, x: Tensor) -> Tensor:
         """Outgoing messages [n, P * M] (port p's message in columns p*M:(p+1)*M)."""
-        return torch.tanh(self.msg(x))
+        return torch.tanh(F.linear(x, self.msg.weight, self.msg.bias))
 
     def step(self, x: Tensor, incoming: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """One LSTM-style update: (internal state + MLP(h), h, c)."""
-        gates = self.cell(torch.cat([incoming, x, h], dim=-1))
+        gates = F.linear(torch.cat([incoming, x, h], dim=-1), self.cell.weight, self.cell.bias)
         i, f, g, o = gates.chunk(4, dim=-1)
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
-        return x + self.update(h), h, c
+        return x + run_mlp(self.update, h), h, c
 
 
 class ModularGNN(nn.Module):
@@ -152,7 +162,7 @@ class ModularGNN(nn.Module):
         cfg = self.config
         present = [t for t in self.catalog.names if graph.num_modules[t] > 0]
         ref = inputs[present[0]]
-        x = {t: self.net(t).inp(inputs[t]) for t in present}
+        x = {t: run_mlp(self.net(t).inp, inputs[t]) for t in present}
         h = {t: ref.new_zeros(graph.num_modules[t], cfg.lstm_hidden) for t in present}
         c = dict(h)
         zero_slot = ref.new_zeros(1, cfg.message)
@@ -174,7 +184,7 @@ class ModularGNN(nn.Module):
                 empty = ref.new_zeros(graph.num_modules[t], self.out_dims[t])
                 out[t] = (empty, empty)
                 continue
-            mean, raw = net.out(x[t]).chunk(2, dim=-1)
+            mean, raw = run_mlp(net.out, x[t]).chunk(2, dim=-1)
             out[t] = (mean, soft_clamp(raw, cfg.logvar_min, cfg.logvar_max))
         return out
 
