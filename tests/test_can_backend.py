@@ -6,6 +6,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -36,8 +37,8 @@ def robot(channel: str, tmp_path: Path) -> Iterator[EmulatedRobot]:
         yield r
 
 
-def make_backend(robot: EmulatedRobot, **options: object) -> CanBackend:
-    opts: dict[str, object] = {"interface": "virtual", "calibration_dir": str(robot.calibration_dir)}
+def make_backend(robot: EmulatedRobot, **options: Any) -> CanBackend:
+    opts: dict[str, Any] = {"interface": "virtual", "calibration_dir": str(robot.calibration_dir)}
     opts.update(options)
     backend = CanBackend(**opts)
     backend.configure(DESIGN, robot.transports)

@@ -6,6 +6,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -38,7 +39,7 @@ def channel() -> str:
     return f"ctl-{uuid.uuid4().hex[:8]}"
 
 
-def active_controller(robot: EmulatedRobot, policy: GnnPolicySource, **options: object) -> Controller:
+def active_controller(robot: EmulatedRobot, policy: GnnPolicySource, **options: Any) -> Controller:
     backend = CanBackend(interface="virtual", calibration_dir=str(robot.calibration_dir), **options)
     ctl = Controller(backend, policy)
     ctl.set_design(DESIGN, robot.transports)
@@ -97,6 +98,7 @@ def test_axis_error_gives_safe_stop_and_idle_axes(robot: EmulatedRobot, policy: 
     assert any("CURRENT_LIMIT_VIOLATION" in e.message for e in ctl.drain_events())
     time.sleep(0.05)
     assert all(a.state == od.AxisState.IDLE and a.vel_setpoint == 0.0 for a in robot.emulator.axes)
+    assert isinstance(robot.plant, FirstOrderPlant)
     assert robot.plant.velocity == pytest.approx(np.zeros(DESIGN.num_joints), abs=0.05)
     ctl.backend.close()
 

@@ -27,7 +27,7 @@ def buses() -> Iterator[tuple[can.BusABC, can.BusABC]]:
 
 
 def received(bus: can.BusABC) -> list[object]:
-    out = []
+    out: list[object] = []
     while (msg := bus.recv(timeout=0.0)) is not None:
         out.append(imu_can.decode_imu(msg) if imu_can.is_imu_frame(msg) else od.decode(msg))
     return out
