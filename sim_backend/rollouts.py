@@ -117,7 +117,9 @@ def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100) -> tuple[np
 
 # -- worker processes ---------------------------------------------------------------
 
-_ENVS: dict[str, ModularEnv] = {}
+_ENVS: dict[tuple[str, bool], ModularEnv] = {}
+_MAX_ENVS = 4
+"""Envs a worker keeps (tasks come design by design, so older ones are rarely needed again)."""
 
 
 @dataclass(frozen=True)
@@ -132,9 +134,12 @@ class _Task:
 
 
 def _run_task(task: _Task) -> tuple[_Task, tuple[np.ndarray, ...]]:
-    env = _ENVS.get(task.design_json)
+    key = (task.design_json, task.start_noise)
+    env = _ENVS.get(key)
     if env is None:
-        env = _ENVS[task.design_json] = ModularEnv(Design.from_json(task.design_json), start_noise=task.start_noise)
+        if len(_ENVS) >= _MAX_ENVS:
+            _ENVS.pop(next(iter(_ENVS))).close()
+        env = _ENVS[key] = ModularEnv(Design.from_json(task.design_json), start_noise=task.start_noise)
     parts = [rollout(env, _rollout_rng(task.seed, task.label, i), task.T) for i in range(task.start, task.stop)]
     arrays = tuple(np.stack([p[k] for p in parts]) for k in range(4))
     return task, tuple(a if a.dtype == bool else a.astype(np.float32) for a in arrays)
