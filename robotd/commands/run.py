@@ -1,0 +1,53 @@
+"""``robotd run --config FILE``: the on-robot daemon."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from pathlib import Path
+
+HELP = "run the daemon on the robot with a TOML config (see configs/robot.example.toml)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="TOML config file")
+    p.add_argument("--rerun-save", type=Path, metavar="FILE.rrd", help="also write telemetry to this file")
+    p.add_argument("--rerun-connect", metavar="URL", help="also stream telemetry to this viewer")
+    p.add_argument("--rerun-serve", action="store_true", help="also serve telemetry over gRPC")
+    p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (tests)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import logging
+
+    from robotd.backends import create_backend
+    from robotd.config import load_config
+    from robotd.daemon import Daemon
+    from robotd.policy_source import load_policy_source
+    from robotd.telemetry import Telemetry
+
+    config = load_config(args.config)
+    tele = config.telemetry
+    overrides = {"save": args.rerun_save, "connect": args.rerun_connect, "serve": args.rerun_serve or None}
+    tele = dataclasses.replace(tele, **{k: v for k, v in overrides.items() if v is not None})
+    policy = load_policy_source(config.policy)
+    backend = create_backend(config.backend.name, config.backend.options)
+    telemetry = Telemetry(tele) if tele.enabled else None
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if args.max_seconds is not None:
+        threading.Timer(args.max_seconds, stop.set).start()
+    logging.getLogger("robotd").warning(
+        "robotd run: robot %r, backend %s, %s, listening on %s",
+        config.daemon.robot, config.backend.name, policy.description, ", ".join(config.daemon.zenoh.listen),
+    )
+    try:
+        with Daemon(config.daemon, backend, policy, telemetry) as daemon:
+            daemon.run(stop)
+    finally:
+        if telemetry is not None:
+            telemetry.close()
+    return 0
