@@ -200,7 +200,12 @@ class ModularEnv:
             for i in range(p.getNumJoints(self.body_id, physicsClientId=c))
         }
         self._j = _Joints.of(self.design, [by_name[n] for n in self.joint_names], cfg.force_scale)
-        links = {p.getJointInfo(self.body_id, i, physicsClientId=c)[12].decode(): i for i in by_name.values()}
+        self._apply_dynamics({p.getJointInfo(self.body_id, i, physicsClientId=c)[12].decode(): i for i in by_name.values()})
+        self._com_local: tuple[float, float, float] = p.getDynamicsInfo(self.body_id, -1, physicsClientId=c)[3]
+
+    def _apply_dynamics(self, links: dict[str, int]) -> None:
+        """Friction per contact link and damping per joint, from the catalog."""
+        c = self._client
         for fr in link_frictions(self.design):
             kw: dict[str, Any] = {"lateralFriction": fr.lateral}
             if fr.anisotropic is not None:
@@ -208,7 +213,6 @@ class ModularEnv:
             p.changeDynamics(self.body_id, links.get(fr.link, -1), physicsClientId=c, **kw)
         for j, damping in zip(self._j.index, self._j.damping, strict=True):
             p.changeDynamics(self.body_id, j, jointDamping=float(damping), physicsClientId=c)
-        self._com_local: tuple[float, float, float] = p.getDynamicsInfo(self.body_id, -1, physicsClientId=c)[3]
 
     # -- Gymnasium-style API ---------------------------------------------------------
 
@@ -295,13 +299,7 @@ class ModularEnv:
         if u.shape != (self.num_joints,):
             raise SimError(f"action must have {self.num_joints} entries (one per joint), got shape {u.shape}")
         self._command(u * self._j.vmax)
-        c = self._client
-        for _ in range(self.config.substeps):
-            p.stepSimulation(physicsClientId=c)
-        self._steps += 1
-        self._read()
-        truncated = self.time_limit is not None and self._steps >= self.time_limit
-        return StepResult(self.module_states(), self.flipped, truncated, {"torque": self._tau.copy()})
+        return self.advance()
 
     def _command(self, velocity: np.ndarray) -> None:
         p.setJointMotorControlArray(
