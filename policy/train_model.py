@@ -27,7 +27,7 @@ from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims
 from policy.model import DynamicsModel, TypeStates, normalisation_stats
 
-__all__ = ["TrainConfig", "ModelTrainer", "build_core", "ARCHS", "Batch"]
+__all__ = ["TrainConfig", "ModelTrainer", "build_core", "ARCHS", "Batch", "ModelRun", "run_model_training"]
 
 ARCHS = ("gnn", "hc-mlp", "trunk-mlp")
 
@@ -227,3 +227,72 @@ class ModelTrainer:
 
 def designs_of(data: Mapping[str, Rollouts]) -> list[Design]:
     return [data[n].design for n in sorted(data)]
+
+
+@dataclass(frozen=True)
+class ModelRun:
+    """One model training run from rollouts to a checkpoint (``robotd train --stage model``)."""
+
+    data_dir: str
+    """Directory of ``<design>.npz`` rollout files."""
+    designs: tuple[str, ...]
+    """Design names to train on."""
+    out: str
+    """Checkpoint directory to write (and to resume from)."""
+    arch: str = "gnn"
+    """gnn, hc-mlp or trunk-mlp."""
+    gnn: GNNConfig = GNNConfig()
+    """Network sizes (the MLPs use ``hidden`` and ``mlp_layers``)."""
+    train: TrainConfig = TrainConfig()
+    """Schedule."""
+    val_fraction: float = 0.1
+    """Share of each design's episodes held out for validation."""
+    max_episodes: int | None = None
+    """Use at most this many training episodes per design (data-size experiments)."""
+    resume: bool = False
+    """Continue from ``out`` if it holds a checkpoint of this run."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+def run_model_training(run: ModelRun) -> dict[str, Any]:
+    """Train, validating and checkpointing every ``val_every`` steps; returns the last validation."""
+    from pathlib import Path
+
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
+    from policy.data import load_rollouts
+
+    data = load_rollouts(Path(run.data_dir), list(run.designs))
+    splits = {n: r.split(run.val_fraction, seed=run.train.seed) for n, r in data.items()}
+    train = {n: s[0] if run.max_episodes is None else s[0].select(slice(0, run.max_episodes))
+             for n, s in splits.items()}
+    val = {n: s[1] for n, s in splits.items()}
+    out = Path(run.out)
+    resumed = run.resume and (out / "trainer.pt").is_file()
+    if resumed:
+        module, _ = load_checkpoint(out, kind="model")
+        assert isinstance(module, DynamicsModel)
+        model = module
+    else:
+        core = build_core(run.arch, DEFAULT_CATALOG, list(run.designs), run.gnn)
+        model = DynamicsModel(DEFAULT_CATALOG, core, normalise=run.train.normalise)
+    trainer = ModelTrainer(model, train, val, run.train)
+    if resumed:
+        trainer.load_state_dict(torch.load(out / "trainer.pt", weights_only=True))
+    else:
+        trainer.fit_normalisation()
+    dt = next(iter(data.values())).dt
+
+    def save(result: dict[str, Any]) -> None:
+        manifest = make_manifest(
+            "model", run.arch, DEFAULT_CATALOG, run.gnn, dt=dt, designs=list(run.designs),
+            normalisation={"enabled": run.train.normalise}, evaluation=result,
+            train_config=run.train.to_json(), data_dir=str(run.data_dir), step=trainer.step,
+            train_episodes={n: r.num_episodes for n, r in train.items()},
+            parameters=sum(p.numel() for p in model.parameters()))
+        save_checkpoint(out, model, manifest, extra={"trainer.pt": trainer.state_dict()})
+
+    result = trainer.run(run.train.steps, progress=run.progress, on_validate=save)
+    save(result)
+    return result
