@@ -63,7 +63,7 @@ def test_teleop_thread_publishes_and_stops_with_a_zero(router: tuple[str, zenoh.
     with Recorder(path) as r:
         for record in script:
             r.write(record)
-    goals = session.declare_subscriber(goal_key("robot"), zenoh.handlers.FifoChannel(256))
+    goals = session.declare_subscriber(goal_key("r1"), zenoh.handlers.FifoChannel(256))
     with TeleopThread(TeleopConfig(events=path, connect=(endpoint,))) as teleop:
         time.sleep(0.5)
         assert teleop.alive

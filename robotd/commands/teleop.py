@@ -18,7 +18,7 @@ HELP = "gamepad to goals and E-stop over Zenoh (evdev; record and replay event f
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", metavar="PATH", help="evdev device (default: the first gamepad found)")
-    p.add_argument("--robot", default="robot", help="robot name: publishes on robotd/<robot>/goal and /estop")
+    p.add_argument("--robot", default="r1", help="robot name: publishes on robotd/<robot>/goal and /estop")
     p.add_argument(
         "--connect", metavar="ENDPOINT", action="append",
         help="Zenoh endpoint of the daemon, repeatable (default tcp/127.0.0.1:7447)",

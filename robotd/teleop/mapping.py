@@ -47,10 +47,17 @@ class AxisRange:
             raise ConfigError(f"axis range needs max > min, got min={self.min} max={self.max}")
 
     def normalise(self, raw: int) -> float:
-        """Raw value -> [-1, 1], centre of the range at 0, clipped at the ends."""
+        """Raw value -> [-1, 1], centre of the range at 0, clipped at the ends.
+
+        The two middle values of an even-sized range (0 and -1 of -32768..32767)
+        both read as exactly 0, so a stick at rest gives no sideways residue.
+        """
         centre = 0.5 * (self.min + self.max)
         half = 0.5 * (self.max - self.min)
-        return max(-1.0, min(1.0, (raw - centre) / half))
+        offset = raw - centre
+        if abs(offset) <= 0.5:
+            return 0.0
+        return max(-1.0, min(1.0, offset / half))
 
     @property
     def flat_fraction(self) -> float:

@@ -18,7 +18,7 @@ from typing import Any, TextIO
 from robotd.errors import RobotdError
 from robotd.messages import EStop, Goal, estop_key, goal_key
 
-__all__ = ["Sink", "ZenohSink", "JsonLinesSink", "TextSink", "zenoh_client_config", "message_json", "PublishError"]
+__all__ = ["Sink", "ZenohSink", "JsonLinesSink", "TextSink", "message_json", "PublishError"]
 
 log = logging.getLogger("robotd.teleop")
 
@@ -35,17 +35,6 @@ def message_json(msg: Goal | EStop) -> dict[str, Any]:
     return {"kind": "goal" if isinstance(msg, Goal) else "estop", **asdict(msg)}
 
 
-def zenoh_client_config(connect: Sequence[str]) -> Any:
-    """A Zenoh client config connecting to ``connect``, multicast scouting off."""
-    import zenoh
-
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return config
-
-
 class ZenohSink:
     """Publishes goals and E-stops over Zenoh; use as a context manager."""
 
@@ -59,8 +48,10 @@ class ZenohSink:
     def __enter__(self) -> ZenohSink:
         import zenoh
 
+        from robotd.zenoh_config import client_config
+
         try:
-            self._session = zenoh.open(zenoh_client_config(self.connect))
+            self._session = zenoh.open(client_config(self.connect))
         except zenoh.ZError as exc:
             raise PublishError(
                 f"cannot reach a Zenoh router at {', '.join(self.connect)} ({exc}): start the daemon "

@@ -50,7 +50,7 @@ SUMMARY_EVERY_S = 10.0
 class TeleopConfig:
     """Everything ``robotd teleop`` needs."""
 
-    robot: str = "robot"
+    robot: str = "r1"
     """Robot name: goals go to ``robotd/<robot>/goal``."""
     connect: tuple[str, ...] = DEFAULT_CONNECT
     """Zenoh endpoints of the daemon (the router) to connect to as a client."""
