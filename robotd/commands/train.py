@@ -57,10 +57,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_mbrl(config: Path, run_dir: Path) -> int:
+    import importlib
+
     from robotd.errors import ConfigError
 
     try:
-        from policy import mbrl
+        mbrl = importlib.import_module("policy.mbrl")
     except ModuleNotFoundError as exc:
         if exc.name not in ("policy.mbrl",):
             raise
