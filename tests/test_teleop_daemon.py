@@ -7,7 +7,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +35,17 @@ def wait_for(pred: Callable[[], bool], timeout: float, what: str) -> float:
     return time.monotonic()
 
 
-@pytest.mark.slow
-def test_teleop_drives_the_daemon_and_its_death_zeroes_the_robot(tmp_path: Path) -> None:
+@dataclass
+class Running:
+    """A daemon ticking in a thread with emulated modules of a design, READY."""
+
+    endpoint: str
+    daemon: Daemon
+    records: list[TickRecord]
+
+
+@pytest.fixture()
+def running(tmp_path: Path) -> Iterator[Running]:
     endpoint = f"unixsock-stream/{tmp_path / 'd.sock'}"
     settings = DaemonSettings(
         robot="r1", zenoh=ZenohSettings(listen=(endpoint,)), control=ControlSettings(goal_timeout=GOAL_TIMEOUT)
@@ -45,38 +55,68 @@ def test_teleop_drives_the_daemon_and_its_death_zeroes_the_robot(tmp_path: Path)
     daemon = Daemon(settings, FakeBackend(), GnnPolicySource.fresh())
     daemon.controller.sink = records.append
     modules = EmulatedModules(descriptors_for(Design.from_name("wnwwnw"), "r1"), lambda: client_config([endpoint]))
-    # pad: deadman + stick forward for 30 s (killed long before)
-    held = write_script(tmp_path / "held.jsonl", drive_script()[:4] + [rec(T0 + 30, ecodes.EV_SYN, ecodes.SYN_REPORT, 0)])
     with daemon, modules:
         loop = threading.Thread(target=daemon.run, args=(stop,))
         loop.start()
-        teleop = None
         try:
             wait_for(lambda: daemon.state == State.READY, 10, "READY")
-            cmd = [sys.executable, "-m", "robotd.cli", "teleop", "--events", str(held), "--connect", endpoint]
-            teleop = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            wait_for(lambda: daemon.state == State.ACTIVE and bool(records) and records[-1].goal_valid, 15, "ACTIVE")
-            time.sleep(0.5)
-            driven = records[-1]
-            assert driven.goal[0] == pytest.approx(0.157, rel=1e-3) and driven.goal[1:].tolist() == [0.0, 0.0]
-            assert driven.command is not None and np.abs(driven.command.velocity).max() > 0
-            teleop.send_signal(signal.SIGKILL)  # gone without a word: no zero goal from teleop
-            killed = time.monotonic()
-            teleop.wait(5)
-            n = len(records)
-            wait_for(lambda: any(not r.goal_valid for r in records[n - 1:]), 3, "zero after kill")
-            i = next(i for i in range(n - 1, len(records)) if not records[i].goal_valid)
-            first_zero, last_driven = records[i], records[i - 1]
-            assert first_zero.command is not None and not np.any(first_zero.command.velocity)
-            assert not np.any(first_zero.command.torque)
-            after = first_zero.time - killed  # on the daemon's own (monotonic) clock
-            # stale GOAL_TIMEOUT after the daemon took in the last goal (sent up to 1/20 s before the kill),
-            # zero at the next tick (1/12 s); the rest is slack for a loaded 2-core machine
-            assert GOAL_TIMEOUT - 0.1 < after < GOAL_TIMEOUT + 0.4, after
-            print(f"teleop killed -> zero command after {after:.3f} s (goal timeout {GOAL_TIMEOUT} s, "
-                  f"tick gap {first_zero.time - last_driven.time:.3f} s)")
+            yield Running(endpoint, daemon, records)
         finally:
-            if teleop is not None and teleop.poll() is None:
-                teleop.kill()
             stop.set()
             loop.join(10)
+
+
+def teleop_cmd(events: Path, endpoint: str) -> list[str]:
+    return [sys.executable, "-m", "robotd.cli", "teleop", "--events", str(events), "--connect", endpoint]
+
+
+@pytest.mark.slow
+def test_teleop_drives_the_daemon_and_its_death_zeroes_the_robot(running: Running, tmp_path: Path) -> None:
+    daemon, records = running.daemon, running.records
+    # pad: deadman + stick forward for 30 s (killed long before)
+    held = write_script(tmp_path / "held.jsonl", drive_script()[:4] + [rec(T0 + 30, ecodes.EV_SYN, ecodes.SYN_REPORT, 0)])
+    teleop = subprocess.Popen(teleop_cmd(held, running.endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        wait_for(lambda: daemon.state == State.ACTIVE and bool(records) and records[-1].goal_valid, 15, "ACTIVE")
+        time.sleep(0.5)
+        driven = records[-1]
+        assert driven.goal[0] == pytest.approx(0.157, rel=1e-3) and driven.goal[1:].tolist() == [0.0, 0.0]
+        assert driven.command is not None and np.abs(driven.command.velocity).max() > 0
+        teleop.send_signal(signal.SIGKILL)  # gone without a word: no zero goal from teleop
+        killed = time.monotonic()
+        teleop.wait(5)
+        n = len(records)
+        wait_for(lambda: any(not r.goal_valid for r in records[n - 1:]), 3, "zero after kill")
+        i = next(i for i in range(n - 1, len(records)) if not records[i].goal_valid)
+        first_zero, last_driven = records[i], records[i - 1]
+        assert first_zero.command is not None and not np.any(first_zero.command.velocity)
+        assert not np.any(first_zero.command.torque)
+        after = first_zero.time - killed  # on the daemon's own (monotonic) clock
+        # stale GOAL_TIMEOUT after the daemon took in the last goal (sent up to 1/20 s before the kill),
+        # zero at the next tick (1/12 s); the rest is slack for a loaded 2-core machine
+        assert GOAL_TIMEOUT - 0.1 < after < GOAL_TIMEOUT + 0.4, after
+        print(f"teleop killed -> zero command after {after:.3f} s (goal timeout {GOAL_TIMEOUT} s, "
+              f"tick gap {first_zero.time - last_driven.time:.3f} s)")
+    finally:
+        if teleop.poll() is None:
+            teleop.kill()
+        teleop.wait(5)
+
+
+@pytest.mark.slow
+def test_pad_estop_latches_the_daemon_and_reset_releases_it(running: Running, tmp_path: Path) -> None:
+    daemon = running.daemon
+    script = drive_script()[:4] + [
+        rec(T0 + 0.6, ecodes.EV_KEY, ecodes.BTN_EAST, 1),  # E-stop while driving
+        rec(T0 + 0.65, ecodes.EV_KEY, ecodes.BTN_EAST, 0),
+        rec(T0 + 0.9, ecodes.EV_KEY, ecodes.BTN_TL, 0),
+        rec(T0 + 1.2, ecodes.EV_KEY, ecodes.BTN_START, 1),  # reset
+        rec(T0 + 1.25, ecodes.EV_KEY, ecodes.BTN_START, 0),
+        rec(T0 + 1.6, ecodes.EV_SYN, ecodes.SYN_REPORT, 0),
+    ]
+    res = subprocess.run(teleop_cmd(write_script(tmp_path / "e.jsonl", script), running.endpoint),
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    wait_for(lambda: daemon.state == State.READY, 3, "READY after the reset")
+    states = [e.data.get("state") for e in daemon.events if e.kind == "state"]
+    assert states[-3:] == ["ACTIVE", "SAFE_STOP", "READY"], states
