@@ -151,6 +151,8 @@ def _check_transport(value: Any, path: str, depth: int) -> None:
     """Transport objects: nested objects of strings, finite numbers and lists of them."""
     if depth > _MAX_TRANSPORT_DEPTH:
         raise DescriptorError(path, "nested too deeply")
+    if depth == 0 and not isinstance(value, dict):
+        raise DescriptorError(path, f"must be an object, got {type(value).__name__}")
     if isinstance(value, dict):
         for k, v in value.items():
             _check_transport(v, f"{path}.{k}", depth + 1)
@@ -159,8 +161,6 @@ def _check_transport(value: Any, path: str, depth: int) -> None:
             if isinstance(v, dict | list):
                 raise DescriptorError(f"{path}[{i}]", "lists may hold only strings and numbers")
             _check_transport(v, f"{path}[{i}]", depth + 1)
-    elif depth == 0:
-        raise DescriptorError(path, f"must be an object, got {type(value).__name__}")
     elif isinstance(value, float) and not math.isfinite(value):
         raise DescriptorError(path, "must be finite")
     elif not isinstance(value, str | int | float | bool):

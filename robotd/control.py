@@ -32,10 +32,10 @@ import numpy as np
 
 from modules_hw.backend import Backend, BackendFault, Feedback, JointCommand
 from modules_hw.design import Design
+from modules_hw.errors import RobotdError
 from policy import layouts
-from policy.goals import velocity_to_displacement
 from robotd.messages import Goal, MessageError
-from robotd.observation import ObservationBuilder
+from robotd.observation import ObservationBuilder, goal_to_displacement
 from robotd.policy_source import CheckpointError, DesignPolicy, PolicySource
 from robotd.timing import TimingStats
 
@@ -294,6 +294,9 @@ class Controller:
             self._fault(f"feedback: {exc}")
             return None, None, time.perf_counter() - t0, zero_goal
         t_read = time.perf_counter() - t0
+        if not _finite(feedback):
+            self._fault("non-finite feedback (joint or IMU readings)")
+            return feedback, None, t_read, zero_goal
         command, used = self._command(feedback, goal)
         if command is None:
             return feedback, None, t_read, zero_goal
@@ -313,11 +316,12 @@ class Controller:
         if self.state != State.ACTIVE or goal is None:
             return zero, np.zeros(3)
         velocity = np.array([goal.vx, goal.vy, goal.wz])
-        inputs = self._obs.build(previous, velocity_to_displacement(velocity, self.policy_source.limits))
-        if not self._obs.is_finite(inputs):
-            self._fault("non-finite feedback (joint or IMU readings)")
+        inputs = self._obs.build(previous, goal_to_displacement(velocity, self.policy_source.limits))
+        try:
+            outputs = self._policy(inputs)
+        except RobotdError as exc:
+            self._fault(f"policy: {exc}")
             return None, velocity
-        outputs = self._policy(inputs)
         command = self._to_command(outputs, feedback.position)
         if command is None:
             self._fault("the policy produced non-finite outputs")
@@ -339,3 +343,8 @@ class Controller:
         vel = np.where(((position >= upper) & (vel > 0)) | ((position <= lower) & (vel < 0)), 0.0, vel)
         tau = np.clip(np.concatenate(taus), -effort, effort)
         return JointCommand(vel, tau)
+
+
+def _finite(fb: Feedback) -> bool:
+    arrays = (fb.position, fb.velocity, fb.torque, fb.imu.rpy, fb.imu.gyro)
+    return all(bool(np.all(np.isfinite(a))) for a in arrays)

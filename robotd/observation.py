@@ -19,23 +19,22 @@ import numpy as np
 from modules_hw.backend import Feedback
 from modules_hw.design import Design
 from policy import layouts
+from policy.goals import GoalLimits, velocity_to_displacement
 
-__all__ = ["GOAL_HORIZON_STEPS", "goal_to_displacement", "ObservationBuilder"]
+__all__ = ["goal_to_displacement", "ObservationBuilder"]
 
-GOAL_HORIZON_STEPS = 20
-"""Planning horizon T [control steps] over which the policy's goal displacement is expressed."""
-
-
-def goal_to_displacement(
-    velocity: np.ndarray, dt: float, horizon: int = GOAL_HORIZON_STEPS
-) -> np.ndarray:
+def goal_to_displacement(velocity: np.ndarray, limits: GoalLimits) -> np.ndarray:
     """Goal velocity (vx [m/s], vy [m/s], wz [rad/s]) -> policy goal (dx [m], dy [m], dyaw [rad]).
 
     The policy was trained on goals given as the desired displacement of the
-    body over the ``horizon``-step planning horizon in the yaw-aligned frame:
-    ``(vx, vy, wz) * horizon * dt``, with ``dt`` the checkpoint's control step.
+    body in the yaw-aligned frame over the planning horizon of ``T`` states
+    (``limits.horizon``, 20), whose targets move linearly from the start pose:
+    that spans ``T - 1`` control steps of the checkpoint's ``dt``, so the goal
+    is ``(vx, vy, wz) * (T - 1) * dt`` (the same conversion as training,
+    :func:`policy.goals.velocity_to_displacement`; a 10-step window of
+    perfect tracking then covers ``goal * 10 / 19``, as the metric assumes).
     """
-    return np.asarray(velocity, dtype=float) * (horizon * dt)
+    return velocity_to_displacement(np.asarray(velocity, dtype=float), limits)
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ which builds the policy for a discovered design from the same weights
 from __future__ import annotations
 
 import logging
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol
@@ -17,17 +18,14 @@ from typing import Protocol
 import numpy as np
 
 from modules_hw.design import Design
-from modules_hw.errors import RobotdError
-from policy.goals import DEFAULT_LIMITS, GoalLimits
+from policy.checkpoint import CheckpointError, fresh_policy_checkpoint
+from policy.goals import GoalLimits
+from policy.runtime import PolicyRunner
 
-try:
-    from policy.checkpoint import CheckpointError  # type: ignore[import-not-found,unused-ignore]
-except ImportError:  # pragma: no cover - until the checkpoint module exists
-
-    class CheckpointError(RobotdError):  # type: ignore[no-redef]
-        """A checkpoint that is corrupt, incomplete or does not fit the design."""
-
-__all__ = ["CheckpointError", "DesignPolicy", "PolicySource", "GnnPolicySource", "load_policy_source", "SHIPPED_POLICY"]
+__all__ = [
+    "CheckpointError", "DesignPolicy", "PolicySource", "RunnerPolicySource", "GnnPolicySource",
+    "load_policy_source", "SHIPPED_POLICY",
+]
 
 log = logging.getLogger(__name__)
 
@@ -66,70 +64,49 @@ class PolicySource(Protocol):
         ...
 
 
-class _GnnDesignPolicy:
-    def __init__(self, net: object, design: Design) -> None:
-        import torch
+class RunnerPolicySource:
+    """A checkpoint loaded into a :class:`policy.runtime.PolicyRunner` (weights shared by every design)."""
 
-        from policy.policy_net import PolicyLayout
-
-        self._torch = torch
-        self._net = net
-        self._design = design
-        self._layout = PolicyLayout.of(design)
-        dims = [2 * design.catalog[m.type].num_joints for m in design.modules]
-        self._splits = np.cumsum(dims)[:-1]
-
-    def __call__(self, inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
-        from policy.policy_net import policy_forward
-
-        flat = np.concatenate([np.asarray(x, np.float32) for x in inputs])[None, :]
-        with self._torch.inference_mode():
-            mean, _ = policy_forward(self._net, [self._design], [self._torch.from_numpy(flat)])[0]  # type: ignore[arg-type]
-        return list(np.split(mean[0].numpy().astype(float), self._splits))
-
-
-class GnnPolicySource:
-    """A modular GNN policy held in memory (weights shared by every design)."""
-
-    def __init__(self, net: object, limits: GoalLimits, description: str) -> None:
-        self._net = net
-        self._limits = limits
+    def __init__(self, runner: PolicyRunner, description: str) -> None:
+        self._runner = runner
         self._description = description
 
     @property
     def dt(self) -> float:
-        return self._limits.dt
+        return self._runner.dt
 
     @property
     def limits(self) -> GoalLimits:
-        return self._limits
+        return self._runner.limits
 
     @property
     def description(self) -> str:
         return self._description
 
+    @property
+    def trained(self) -> bool:
+        return bool(self._runner.manifest.get("trained", True))
+
     def for_design(self, design: Design) -> DesignPolicy:
-        known = set(getattr(self._net, "in_dims", {}))
-        for m in design.modules:
-            if known and m.type not in known:
-                raise CheckpointError(
-                    f"the policy has no networks for module type {m.type!r} (module {m.uid!r}); "
-                    f"it knows {', '.join(sorted(known))}: train a checkpoint that includes it"
-                )
-        return _GnnDesignPolicy(self._net, design)
+        return self._runner.for_design(design).act
 
     @classmethod
-    def fresh(cls, seed: int = 0) -> GnnPolicySource:
+    def load(cls, path: Path) -> RunnerPolicySource:
+        runner = PolicyRunner.from_checkpoint(path)
+        trained = bool(runner.manifest.get("trained", True))
+        return cls(runner, f"policy {path}" + ("" if trained else " (UNTRAINED: the robot will not walk)"))
+
+    @classmethod
+    def fresh(cls, seed: int = 0) -> RunnerPolicySource:
         """A freshly initialised (untrained) policy of the paper's sizes."""
-        import torch
+        with tempfile.TemporaryDirectory(prefix="robotd-fresh-policy-") as tmp:
+            path = fresh_policy_checkpoint(Path(tmp) / "policy", seed=seed)
+            runner = PolicyRunner.from_checkpoint(path)
+        return cls(runner, "freshly initialised policy (UNTRAINED: the robot will not walk)")
 
-        from modules_hw.catalog import DEFAULT_CATALOG
-        from policy.gnn import GNNConfig
-        from policy.policy_net import build_policy
 
-        torch.manual_seed(seed)
-        net = build_policy(DEFAULT_CATALOG, GNNConfig(hidden=250)).eval()
-        return cls(net, DEFAULT_LIMITS, "freshly initialised policy (UNTRAINED: the robot will not walk)")
+GnnPolicySource = RunnerPolicySource
+"""Older name of :class:`RunnerPolicySource`."""
 
 
 def load_policy_source(path: Path | None) -> PolicySource:
@@ -138,16 +115,7 @@ def load_policy_source(path: Path | None) -> PolicySource:
         path = SHIPPED_POLICY
     if path is None:
         log.warning("NO TRAINED POLICY: robotd/assets/policy is missing; using a freshly initialised policy")
-        return GnnPolicySource.fresh()
+        return RunnerPolicySource.fresh()
     if not Path(path).exists():
         raise CheckpointError(f"policy checkpoint {path} does not exist; give --policy PATH or train one")
-    return _from_checkpoint(Path(path))
-
-
-def _from_checkpoint(path: Path) -> PolicySource:
-    try:
-        from policy.runtime import PolicyRunner  # type: ignore[import-not-found]
-    except ImportError as exc:
-        raise CheckpointError(f"cannot load {path}: the checkpoint loader is not installed ({exc})") from exc
-    runner = PolicyRunner.from_checkpoint(path)
-    return GnnPolicySource(runner.net, runner.limits, f"policy {path}")
+    return RunnerPolicySource.load(Path(path))

@@ -1,0 +1,237 @@
+"""The control loop and state machine, stepped deterministically on the fake backend."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+
+from modules_hw.design import Design
+from policy.goals import GoalLimits
+from robotd.backends.fake import FakeBackend
+from robotd.control import ControlSettings, Controller, State
+from robotd.messages import Goal
+from robotd.policy_source import CheckpointError, DesignPolicy
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class RecordingPolicy:
+    """Outputs ``value`` for every joint output; records the inputs it was given."""
+
+    def __init__(self, value: float = 0.5, refuse: str | None = None) -> None:
+        self.value, self.refuse = value, refuse
+        self.inputs: list[list[np.ndarray]] = []
+        self.built: list[str] = []
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / 12.0
+
+    @property
+    def limits(self) -> GoalLimits:
+        return GoalLimits()
+
+    @property
+    def description(self) -> str:
+        return "test policy"
+
+    def for_design(self, design: Design) -> DesignPolicy:
+        if self.refuse and any(m.type == self.refuse for m in design.modules):
+            raise CheckpointError(f"no networks for module type {self.refuse!r}")
+        self.built.append(design.label())
+        dims = [2 * design.catalog[m.type].num_joints for m in design.modules]
+
+        def act(inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
+            self.inputs.append([np.array(x) for x in inputs])
+            return [np.full(d, self.value) for d in dims]
+
+        return act
+
+
+def make(design: str = "lnwwnl", **kw: float) -> tuple[Controller, FakeBackend, RecordingPolicy, Clock]:
+    backend, policy, clock = FakeBackend(), RecordingPolicy(), Clock()
+    ctl = Controller(backend, policy, ControlSettings(**kw), clock=clock)
+    ctl.set_design(Design.from_name(design))
+    return ctl, backend, policy, clock
+
+
+def go(v: float = 0.1, enable: bool = True) -> Goal:
+    return Goal(vx=v, enable=enable)
+
+
+def activate(ctl: Controller) -> None:
+    ctl.tick()  # no goal yet: arms the enable edge
+    ctl.set_goal(go())
+    ctl.tick()
+    assert ctl.state == State.ACTIVE
+
+
+def test_design_gives_ready_and_enable_edge_gives_active() -> None:
+    ctl, backend, policy, _ = make()
+    assert ctl.state == State.READY and policy.built == ["lnwwnl"]
+    ctl.set_goal(go())
+    ctl.tick()
+    assert ctl.state == State.READY, "an enable held from before READY must not activate"
+    ctl.set_goal(go(enable=False))
+    ctl.tick()
+    ctl.set_goal(go())
+    record = ctl.tick()
+    assert ctl.state == State.ACTIVE and backend.active
+    assert record.command is not None and np.all(record.command.velocity != 0)
+
+
+def test_stale_absent_and_disabled_goals_give_zero_commands() -> None:
+    ctl, backend, _, clock = make(goal_timeout=0.5)
+    activate(ctl)
+    assert np.any(ctl.tick().command.velocity != 0)  # type: ignore[union-attr]
+    clock.now += 0.6
+    rec = ctl.tick()
+    assert rec.command is not None and not rec.goal_valid
+    np.testing.assert_array_equal(rec.command.velocity, 0.0)
+    np.testing.assert_array_equal(rec.command.torque, 0.0)
+    ctl.set_goal(go())
+    assert np.any(ctl.tick().command.velocity != 0)  # type: ignore[union-attr]
+    ctl.set_goal(go(enable=False))
+    np.testing.assert_array_equal(ctl.tick().command.velocity, 0.0)  # type: ignore[union-attr]
+    assert ctl.state == State.ACTIVE
+
+
+def test_goal_beyond_limits_is_rejected_with_an_event() -> None:
+    ctl, _, _, _ = make()
+    activate(ctl)
+    ctl.drain_events()
+    ctl.set_goal(Goal(vx=5.0, enable=True))
+    events = ctl.drain_events()
+    assert [e.kind for e in events] == ["goal_rejected"] and "exceeds" in events[0].message
+    ctl.set_goal(Goal(wz=-9.0, enable=True))
+    assert ctl.drain_events()[0].kind == "goal_rejected"
+
+
+def test_estop_latches_until_reset() -> None:
+    ctl, backend, _, _ = make()
+    activate(ctl)
+    ctl.estop("test")
+    assert ctl.state == State.SAFE_STOP and not backend.active
+    np.testing.assert_array_equal(backend.last_command.velocity, 0.0)  # type: ignore[union-attr]
+    writes = backend.writes
+    for _ in range(5):
+        ctl.set_goal(go())
+        assert ctl.tick().command is None
+    assert ctl.state == State.SAFE_STOP and backend.writes == writes
+    ctl.reset()
+    assert ctl.state == State.READY
+    ctl.tick()
+    assert ctl.state == State.READY, "enable held through the reset must be released first"
+    ctl.set_goal(go(enable=False))
+    ctl.tick()
+    ctl.set_goal(go())
+    ctl.tick()
+    assert ctl.state == State.ACTIVE
+
+
+@pytest.mark.parametrize("fault", ["read", "write", "nan"])
+def test_backend_faults_zero_then_latch_safe_stop(fault: str) -> None:
+    ctl, backend, _, _ = make()
+    activate(ctl)
+    ctl.drain_events()
+    backend.inject(fault)  # type: ignore[arg-type]
+    ctl.set_goal(go())
+    ctl.tick()
+    assert ctl.state == State.SAFE_STOP and not backend.active
+    np.testing.assert_array_equal(backend.last_command.velocity, 0.0)  # type: ignore[union-attr]
+    kinds = [e.kind for e in ctl.drain_events()]
+    assert kinds[0] == "fault" and "state" in kinds
+
+
+def test_non_finite_policy_output_is_never_sent() -> None:
+    ctl, backend, policy, _ = make()
+    activate(ctl)
+    policy.value = float("nan")
+    ctl.set_design(Design.from_name("llllll"))  # rebuild with the NaN policy
+    ctl.set_goal(go(enable=False))
+    ctl.tick()
+    ctl.set_goal(go())
+    ctl.tick()
+    assert ctl.state == State.SAFE_STOP
+    assert np.all(np.isfinite(backend.last_command.velocity))  # type: ignore[union-attr]
+
+
+def test_commands_clamped_to_limits_and_scales() -> None:
+    ctl, backend, policy, _ = make("wwwwww", velocity_scale=0.5)
+    policy.value = 1.0
+    ctl.set_design(Design.from_name("wnwwnw"))
+    activate(ctl)
+    rec = ctl.tick()
+    vmax = np.array([1.466, 3.14] * 4)
+    np.testing.assert_allclose(np.abs(rec.command.velocity), 0.5 * vmax)  # type: ignore[union-attr]
+
+
+def test_policy_sees_the_previous_ticks_observation() -> None:
+    ctl, backend, policy, _ = make("lnllnl")
+    activate(ctl)
+    seen = []
+    for _ in range(4):
+        before = backend.read()
+        ctl.set_goal(go())
+        ctl.tick()
+        seen.append(before)
+    # The input at tick t holds the joint angles read at tick t-1 (one step of latency).
+    for t in range(1, 4):
+        leg_in = policy.inputs[-4 + t][1]
+        np.testing.assert_allclose(leg_in[:3], seen[t - 1].position[:3])
+        assert not np.allclose(leg_in[:3], seen[t].position[:3])
+
+
+def test_goal_reaches_the_policy_as_horizon_displacement() -> None:
+    ctl, _, policy, _ = make()
+    activate(ctl)
+    ctl.set_goal(Goal(vx=0.2, vy=-0.1, wz=0.5, enable=True))
+    ctl.tick()
+    body = policy.inputs[-1][0]
+    np.testing.assert_allclose(body[5:], np.array([0.2, -0.1, 0.5]) * 19 / 12)
+
+
+def test_design_change_zeroes_at_once_and_rebuilds_with_same_weights() -> None:
+    ctl, backend, policy, _ = make("llllll")
+    activate(ctl)
+    assert np.any(backend.last_command.velocity != 0)  # type: ignore[union-attr]
+    ctl.set_design(Design.from_name("lnllll"))
+    assert ctl.state == State.READY and not backend.active
+    np.testing.assert_array_equal(backend.last_command.velocity, 0.0)  # type: ignore[union-attr]
+    assert policy.built == ["llllll", "lnllll"]
+    ctl.set_goal(go())
+    ctl.tick()
+    assert ctl.state == State.READY, "a design change waits for a new enable"
+
+
+def test_checkpoint_refusing_a_module_type_keeps_discovering() -> None:
+    backend, policy = FakeBackend(), RecordingPolicy(refuse="wheel")
+    ctl = Controller(backend, policy, clock=Clock())
+    ctl.set_design(Design.from_name("lnwwnl"))
+    assert ctl.state == State.DISCOVERING
+    assert any("wheel" in e.message for e in ctl.drain_events() if e.kind == "fault")
+
+
+def test_losing_the_body_goes_back_to_discovering() -> None:
+    ctl, backend, _, _ = make()
+    activate(ctl)
+    ctl.set_design(None)
+    assert ctl.state == State.DISCOVERING and not backend.active
+    assert ctl.tick().command is None
+
+
+def test_timing_counts_deadline_misses() -> None:
+    ctl, _, _, _ = make()
+    ctl.tick(lateness=0.0)
+    ctl.tick(lateness=0.2)
+    summary = ctl.timing.summary()
+    assert summary["ticks"] == 2 and summary["deadline_misses"] == 1
+    assert summary["work_p99_ms"] > 0
