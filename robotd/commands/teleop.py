@@ -46,10 +46,11 @@ def _limits(args: argparse.Namespace) -> GoalLimits:
         if args.max_yaw_rate is not None:
             raise ConfigError("--policy reads both limits from the checkpoint: drop --max-yaw-rate")
         return limits_from_checkpoint(args.policy)
-    return GoalLimits(
-        args.max_speed if args.max_speed is not None else DEFAULT_GOAL_LIMITS.max_speed,
-        args.max_yaw_rate if args.max_yaw_rate is not None else DEFAULT_GOAL_LIMITS.max_yaw_rate,
-    )
+    speed = args.max_speed if args.max_speed is not None else DEFAULT_GOAL_LIMITS.max_speed
+    yaw = args.max_yaw_rate if args.max_yaw_rate is not None else DEFAULT_GOAL_LIMITS.max_yaw_rate
+    if not (speed > 0 and yaw > 0):
+        raise ConfigError(f"--max-speed and --max-yaw-rate must be positive, got {speed} and {yaw}")
+    return GoalLimits(speed, yaw)
 
 
 def _list_mappings() -> int:

@@ -23,10 +23,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
 
 from evdev import InputEvent, ecodes
 
+from policy.goals import DEFAULT_LIMITS, GoalLimits
 from robotd.errors import ConfigError
 from robotd.messages import EStop, Goal
 from robotd.teleop.mapping import AxisRange, Mapping, code_name
@@ -37,22 +37,8 @@ Output = Goal | EStop
 """What the core asks to publish."""
 
 
-@dataclass(frozen=True)
-class GoalLimits:
-    """Goal limits of the policy (PAPER_FACTS.md; a checkpoint manifest's ``goal_limits``)."""
-
-    max_speed: float = 0.314
-    """Largest body speed in the ground plane [m/s]."""
-    max_yaw_rate: float = 1.1
-    """Largest yaw rate [rad/s]."""
-
-    def __post_init__(self) -> None:
-        if not (self.max_speed > 0 and self.max_yaw_rate > 0):
-            raise ConfigError(f"goal limits must be positive, got {self.max_speed} m/s, {self.max_yaw_rate} rad/s")
-
-
-DEFAULT_GOAL_LIMITS = GoalLimits()
-"""The paper's first set of limits: 0.314 m/s, 1.1 rad/s."""
+DEFAULT_GOAL_LIMITS: GoalLimits = DEFAULT_LIMITS
+"""The paper's first set of limits: 0.314 m/s, 1.1 rad/s (``policy.goals.DEFAULT_LIMITS``)."""
 
 
 def deadzone_1d(x: float, dead: float) -> float:

@@ -104,7 +104,7 @@ def limits_from_checkpoint(ckpt_dir: Path) -> GoalLimits:
     try:
         manifest = json.loads(path.read_text())
         gl = manifest["goal_limits"]
-        return GoalLimits(float(gl["max_speed"]), float(gl["max_yaw_rate"]))
+        return GoalLimits(max_speed=float(gl["max_speed"]), max_yaw_rate=float(gl["max_yaw_rate"]))
     except OSError as exc:
         raise ConfigError(f"cannot read {path}: {exc.strerror}; --policy takes a checkpoint directory") from exc
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
