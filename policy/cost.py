@@ -34,16 +34,31 @@ Rows of :func:`paper_cost` (PAPER_FACTS.md, "Cost weights"):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
-from policy.ddp import CostQuadratic
+from policy.ddp import CostQuadratic, DDPConfig, solve
+from policy.linearize import Mode, ModelDynamics, PreviousControl, design_angle_mask
 
-__all__ = ["CostError", "CostConfig", "ResidualCost", "JointTerm", "joint_terms", "paper_cost"]
+if TYPE_CHECKING:
+    from policy.model import DynamicsModel
+
+__all__ = [
+    "CostError",
+    "CostConfig",
+    "ResidualCost",
+    "JointTerm",
+    "joint_terms",
+    "paper_cost",
+    "PlanConfig",
+    "Plan",
+    "plan",
+]
 
 
 class CostError(RobotdError, ValueError):
@@ -248,3 +263,73 @@ def paper_cost(
     wrap[[3, 4, 5]] = True
     dev = x0.device
     return ResidualCost(sel.to(dev), w.expand(horizon, -1).to(dev), ref, wrap.to(dev), n + m)
+
+
+# -- planning on the learned model --------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Settings of one batched trajectory optimisation on the learned model."""
+
+    horizon: int = 20
+    """States per plan including the start (the paper's T = 20)."""
+    ddp: DDPConfig = field(default_factory=DDPConfig)
+    """Solver settings (iterations: 12 on a first solve, 9 on later ones)."""
+    cost: CostConfig = field(default_factory=CostConfig)
+    """Cost weights and targets."""
+    linearize: Mode = "rev"
+    """How the model is differentiated (``rev``, ``fwd`` or ``fd``; see :mod:`policy.linearize`)."""
+    chunk: int | None = 4
+    """Basis directions per batched Jacobian call (4 was fastest on 2 CPU cores); None: all at once."""
+
+
+@dataclass
+class Plan:
+    """Optimised plans for ``B`` trajectories of one design."""
+
+    states: Tensor
+    """Planned flat world-frame states ``[T, B, n]`` (row 0: the starts)."""
+    actions: Tensor
+    """Planned actions ``[T, B, m]`` in [lower, upper]; execute the first ones."""
+    cost: Tensor
+    """Final cost per trajectory ``[B]``."""
+    history: Tensor
+    """Cost after each DDP iteration ``[iterations + 1, B]``."""
+    timings: dict[str, float]
+    """Seconds per solver phase."""
+
+
+def plan(
+    model: DynamicsModel,
+    design: Design,
+    start_states: Tensor,
+    goals: Tensor,
+    seeds: Tensor | None = None,
+    config: PlanConfig = PlanConfig(),
+    prev_actions: Tensor | None = None,
+    t0: Tensor | None = None,
+) -> Plan:
+    """Box-DDP on the model's mean for ``B`` trajectories of ``design``.
+
+    ``start_states [B, n]`` flat world-frame states; ``goals [B, 3]``
+    horizon displacements (dx, dy in the start's yaw frame, dyaw);
+    ``seeds [T, B, m]`` initial actions (default zeros, e.g. a policy
+    rolled out on the model); ``prev_actions [B, m]`` the actions applied
+    just before the start (slew term; default zeros); ``t0 [B]`` tripod
+    clock at the start [s].
+    """
+    f = ModelDynamics(model, design)
+    n, m, batch = f.state_dim, f.action_dim, start_states.shape[0]
+    dtype = start_states.dtype
+    if seeds is None:
+        seeds = start_states.new_zeros(config.horizon, batch, m)
+    if seeds.shape != (config.horizon, batch, m):
+        raise CostError(f"seeds must be [T={config.horizon}, B={batch}, m={m}], got {tuple(seeds.shape)}")
+    prev = start_states.new_zeros(batch, m) if prev_actions is None else prev_actions.to(dtype)
+    cost = paper_cost(design, start_states, goals, config.horizon, config.cost, t0)
+    dyn = PreviousControl(f, n, config.linearize, config.chunk)
+    z0 = torch.cat([start_states, prev], -1)
+    mask = design_angle_mask(design, m).to(start_states.device)
+    res = solve(dyn, cost, z0, seeds.to(dtype), config.ddp, dyn.jacobians, mask)
+    return Plan(res.x[..., :n], res.u, res.cost, res.history, res.timings)

@@ -54,7 +54,7 @@ class DDPError(RobotdError, ValueError):
 class Dynamics(Protocol):
     """Time-invariant, differentiable dynamics ``x_next = f(x [N, n], u [N, m])``."""
 
-    def __call__(self, x: Tensor, u: Tensor) -> Tensor: ...
+    def __call__(self, x: Tensor, u: Tensor, /) -> Tensor: ...
 
 
 Linearizer = Callable[[Tensor, Tensor], tuple[Tensor, Tensor]]

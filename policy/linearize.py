@@ -20,15 +20,27 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 from torch import Tensor
 from torch.func import jvp, vjp, vmap
 
+from modules_hw.design import Design
 from modules_hw.errors import RobotdError
 
-__all__ = ["LinearizeError", "Mode", "jacobians", "finite_difference_jacobians", "PreviousControl"]
+if TYPE_CHECKING:
+    from policy.model import DynamicsModel
+
+__all__ = [
+    "LinearizeError",
+    "Mode",
+    "jacobians",
+    "finite_difference_jacobians",
+    "PreviousControl",
+    "ModelDynamics",
+    "design_angle_mask",
+]
 
 Mode = Literal["rev", "fwd", "fd"]
 
@@ -130,3 +142,32 @@ class PreviousControl:
         a_aug[:, :n, :n] = a
         b_aug = torch.cat([b, torch.eye(m, dtype=b.dtype, device=b.device).expand(rows, m, m)], 1)
         return a_aug, b_aug
+
+
+class ModelDynamics:
+    """The learned model's mean on one design as ``f(x [N, n], u [N, m]) -> x_next [N, n]``.
+
+    States are the design's flat world-frame states, controls its flat
+    actions (design order). The graph index tensors for each batch size are
+    built once and reused.
+    """
+
+    def __init__(self, model: DynamicsModel, design: Design) -> None:
+        self.model = model
+        self.design = design
+        self.state_dim = sum(design.catalog[m.type].state_dim for m in design.modules)
+        self.action_dim = design.num_joints
+
+    def __call__(self, x: Tensor, u: Tensor) -> Tensor:
+        from policy.graph import GraphBatch
+
+        graph = GraphBatch.repeat(self.design, x.shape[0]).to(x.device)
+        out = self.model.step(graph, x, u)
+        assert isinstance(out, Tensor)
+        return out
+
+
+def design_angle_mask(design: Design, extra: int = 0) -> Tensor:
+    """``[n + extra]`` bool: which entries of a design's flat state are angles (then ``extra`` False)."""
+    flags = [a for m in design.modules for a in design.catalog[m.type].angle_mask]
+    return torch.tensor(flags + [False] * extra, dtype=torch.bool)
