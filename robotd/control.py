@@ -185,7 +185,7 @@ class Controller:
 
     def set_design(self, design: Design | None, transports: Mapping[str, Mapping[str, Any]] | None = None) -> None:
         """A new design graph (None: no body). Zero at once, rebuild, wait for a new enable."""
-        if design == self.design and transports == self._transports:
+        if design == self.design and (design is None or transports == self._transports):
             return
         self._zero_and_idle()
         old = self.design.label() if self.design else None

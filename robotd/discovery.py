@@ -187,8 +187,11 @@ class Discovery:
                 return f"a second root module: {other.uid!r} is already the {other.type}"
             if desc.parent is not None and (other.parent, other.port) == (desc.parent, desc.port):
                 return f"port {desc.port} of {desc.parent!r} is already taken by {other.uid!r}"
+        connected = _reachable([*self.modules.values(), desc])
+        if desc not in connected:
+            return None  # waits, outside the design, until its parent arrives
         try:
-            Design.from_modules([d.node() for d in _reachable([*self.modules.values(), desc])], self.catalog)
+            Design.from_modules([d.node() for d in connected], self.catalog)
         except DesignError as exc:
             return f"does not fit the design: {exc}"
         return None

@@ -10,7 +10,7 @@ import pytest
 from modules_hw.design import Design
 from policy.goals import GoalLimits
 from robotd.backends.fake import FakeBackend
-from robotd.control import ControlSettings, Controller, State
+from robotd.control import Controller, ControlSettings, State
 from robotd.messages import Goal
 from robotd.policy_source import CheckpointError, DesignPolicy
 
