@@ -1,0 +1,127 @@
+"""Telemetry: a recording written by the daemon, read back with Rerun's own reader."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+from test_discovery import endpoint, label, make_daemon, modules_for, policy, serve_until  # noqa: F401
+
+from modules_hw.design import Design
+from robotd.control import Event, State, TickRecord
+from robotd.messages import Goal
+from robotd.policy_source import RunnerPolicySource
+from robotd.telemetry import STATE_CODES, Telemetry, TelemetrySettings, sim_link_boxes
+
+
+def read_rrd(path: Path) -> dict[str, dict[str, list[tuple[int | None, Any]]]]:
+    """entity path -> component column -> [(tick, value)] for every chunk of the recording."""
+    out: dict[str, dict[str, list[tuple[int | None, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for chunk in RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        ticks = batch.column("tick").to_pylist() if "tick" in names else [None] * batch.num_rows
+        for name in names:
+            if ":" not in name:
+                continue
+            for tick, value in zip(ticks, batch.column(name).to_pylist(), strict=True):
+                out[chunk.entity_path][name].append((tick, value))
+    return out
+
+
+def scalars(rrd: dict[str, Any], entity: str) -> dict[int, float]:
+    return {t: v[0] for t, v in rrd[entity]["Scalars:scalars"]}
+
+
+def test_daemon_recording_holds_the_expected_entities_and_values(
+    tmp_path: Path, endpoint: str, policy: RunnerPolicySource  # noqa: F811
+) -> None:
+    path = tmp_path / "daemon.rrd"
+    telemetry = Telemetry(TelemetrySettings(save=path))
+    daemon, _ = make_daemon(endpoint, policy)
+    daemon.telemetry = telemetry
+    records: list[TickRecord] = []
+
+    def sink(r: TickRecord) -> None:
+        records.append(r)
+        telemetry.submit(r)
+
+    daemon.controller.sink = sink
+    goal = Goal(vx=0.2, wz=-0.3, enable=True)
+    with daemon, modules_for("lnwwnl", endpoint) as modules:
+        serve_until(daemon, lambda: daemon.state == State.READY, 5.0, "READY")
+        daemon.step(Goal(enable=False))
+        for _ in range(12):
+            daemon.step(goal)
+        modules.unplug("leg-p6")
+        serve_until(daemon, lambda: label(daemon) == "lnwwnn", 2.0, "smaller design")
+        daemon.step(goal)
+    telemetry.close()
+    assert telemetry.drops == 0
+    rrd = read_rrd(path)
+
+    nodes = [v for _, v in rrd["/robot/design"]["GraphNodes:node_ids"]]
+    assert nodes[0] == ["body", "leg-p1", "wheel-p3", "wheel-p4", "leg-p6"]
+    assert nodes[-1] == ["body", "leg-p1", "wheel-p3", "wheel-p4"]
+    edges = [v for _, v in rrd["/robot/design"]["GraphEdges:edges"]][0]
+    assert len(edges) == 4
+
+    active = [r for r in records if r.state == State.ACTIVE and r.command is not None]
+    assert len(active) >= 10
+    pos = scalars(rrd, "/robot/joints/leg-p1/elbow/position")
+    cmd = scalars(rrd, "/robot/joints/wheel-p3/drive/velocity_cmd")
+    ff = scalars(rrd, "/robot/joints/leg-p1/base/torque_ff")
+    names = active[0].design.joint_names()  # type: ignore[union-attr]
+    for r in active:
+        assert pos[r.tick] == pytest.approx(r.feedback.position[names.index("leg-p1.elbow")])  # type: ignore[union-attr]
+        assert cmd[r.tick] == pytest.approx(r.command.velocity[names.index("wheel-p3.drive")])  # type: ignore[union-attr]
+        assert ff[r.tick] == pytest.approx(r.command.torque[names.index("leg-p1.base")])  # type: ignore[union-attr]
+    goal_vx, goal_wz = scalars(rrd, "/robot/velocity/goal/vx"), scalars(rrd, "/robot/velocity/goal/wz")
+    assert [goal_vx[r.tick] for r in active] == pytest.approx([0.2] * len(active))
+    assert [goal_wz[r.tick] for r in active] == pytest.approx([-0.3] * len(active))
+    states = scalars(rrd, "/robot/state")
+    assert STATE_CODES[State.ACTIVE] in states.values() and STATE_CODES[State.READY] in states.values()
+    assert all(v > 0 for v in scalars(rrd, "/robot/loop/work_ms").values())
+    for entity in ("/robot/body/attitude/roll", "/robot/body/rate/wz", "/robot/velocity/achieved/vx",
+                   "/robot/loop/deadline_misses", "/robot/loop/telemetry_drops", "/robot/joints/leg-p1/base/torque"):
+        assert scalars(rrd, entity), entity
+    texts = [v[0] for _, v in rrd["/robot/events"]["TextLog:text"]]
+    assert any("module leg-p6 (leg) left" in t for t in texts)
+    assert any("READY -> ACTIVE" in t for t in texts)
+    assert any("design lnwwnn" in t for t in texts)
+
+
+def test_full_queue_drops_and_counts_never_blocks(tmp_path: Path) -> None:
+    telemetry = Telemetry(TelemetrySettings(save=tmp_path / "drops.rrd", queue_size=2))
+    start = time.perf_counter()
+    accepted = sum(telemetry.submit(Event("test", f"event {i}")) for i in range(2000))
+    elapsed = time.perf_counter() - start
+    telemetry.close()
+    assert telemetry.drops > 0 and accepted + telemetry.drops == 2000
+    assert telemetry.logged == accepted
+    assert elapsed < 1.0  # 2000 non-blocking submits
+    texts = [v[0] for _, v in read_rrd(tmp_path / "drops.rrd")["/robot/events"]["TextLog:text"]]
+    assert len(texts) == accepted
+
+
+def test_sim_robot_in_3d(tmp_path: Path) -> None:
+    from robotd.backends import create_backend
+
+    backend = create_backend("sim", {})
+    backend.configure(Design.from_name("wnwwnw"))
+    boxes = sim_link_boxes(backend)
+    assert sim_link_boxes(object()) is None
+    assert boxes is not None
+    telemetry = Telemetry(TelemetrySettings(save=tmp_path / "sim.rrd"))
+    telemetry.submit(boxes)
+    telemetry.close()
+    backend.close()
+    centers = [v for _, v in read_rrd(tmp_path / "sim.rrd")["/robot/world/links"]["Boxes3D:centers"]][0]
+    assert len(centers) == len(boxes.centers) >= 9  # chassis + 4 wheel modules of 2 links each
+    np.testing.assert_allclose(np.array(centers), boxes.centers, atol=1e-5)
+    assert 0.1 < boxes.centers[0][2] < 0.5  # the chassis stands above the ground
