@@ -89,7 +89,7 @@ def run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:
         if isinstance(layer, nn.Linear):
             x = F.linear(x, layer.weight, layer.bias)
         else:
-            x = torch.relu(x)
+            x = torch.relu_(x)  # in place on the fresh linear output: one less tensor to allocate
     return x
 
 

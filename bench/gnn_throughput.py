@@ -1,0 +1,175 @@
+"""GNN throughput: vectorised per-type forward vs a per-module loop on the same weights.
+
+Figures (same run, same weights, same thread count):
+
+- training samples/s, forward + backward of a one-step Gaussian NLL over the
+  12 training designs, at batch 500 and 32 per design (model sizes: hidden
+  350), vectorised (one GraphBatch of all designs) vs the per-module loop
+  (one design at a time, module by module, gradients accumulated: the
+  authors' approach);
+- inference latency for llllll at batch 1 (policy sizes: hidden 250):
+  PolicyRunner.act vs the loop under inference_mode;
+- at batch 500, the matmul FLOP/s the vectorised step achieves as a
+  fraction of this machine's dense matmul rate, measured in the same run.
+
+Usage: .venv/bin/python bench/gnn_throughput.py [--threads N] [--repeats N]
+Last line: ``speedup_b32: value``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from modules_hw.catalog import DEFAULT_CATALOG as CAT
+from modules_hw.design import TRAINING_DESIGNS, Design
+from policy.checkpoint import make_manifest
+from policy.gnn import GNNConfig, ModularGNN, loop_forward
+from policy.graph import GraphBatch
+from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_inputs, policy_out_dims
+from policy.runtime import PolicyRunner
+
+
+def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """Median wall time [s] of ``fn``."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def nll(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return (0.5 * ((target - mean) ** 2 * torch.exp(-logvar) + logvar)).sum()
+
+
+def linear_flops(seq: nn.Module, rows: int) -> int:
+    return sum(2 * rows * m.in_features * m.out_features for m in seq.modules() if isinstance(m, nn.Linear))
+
+
+def step_flops(gnn: ModularGNN, graph: GraphBatch) -> int:
+    """Matmul FLOPs of one forward + backward (backward = 2x forward) over ``graph``."""
+    fwd = 0
+    for t in CAT.names:
+        n, net = graph.num_modules[t], gnn.net(t)
+        if n == 0:
+            continue
+        fwd += linear_flops(net.inp, n)
+        fwd += gnn.config.n_int * (linear_flops(net.msg, n) + linear_flops(net.cell, n) + linear_flops(net.update, n))
+        fwd += linear_flops(net.out, n) if net.out is not None else 0
+    return 3 * fwd
+
+
+def matmul_rate(threads: int, repeats: int) -> float:
+    """Dense float32 matmul FLOP/s (2048^3), the machine's reference rate."""
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    t = timed(lambda: a @ b, repeats, warmup=2)
+    return 2 * 2048**3 / t
+
+
+class Workload:
+    """Random per-module inputs and targets of the 12 training designs at one batch size."""
+
+    def __init__(self, gnn: ModularGNN, batch: int) -> None:
+        self.gnn = gnn
+        self.designs = [Design.from_name(n) for n in TRAINING_DESIGNS]
+        self.graph = GraphBatch.from_designs(self.designs, [batch] * len(self.designs))
+        ind, outd = model_in_dims(CAT), model_out_dims(CAT)
+        gen = torch.Generator().manual_seed(0)
+        self.per_design = [([torch.randn(batch, ind[m.type], generator=gen) for m in d.modules],
+                            [torch.randn(batch, outd[m.type], generator=gen) for m in d.modules])
+                           for d in self.designs]
+        flat_in = [torch.cat(x, dim=-1) for x, _ in self.per_design]
+        flat_tg = [torch.cat(y, dim=-1) for _, y in self.per_design]
+        self.inputs = self.graph.pack(flat_in, ind)
+        self.targets = self.graph.pack(flat_tg, outd)
+
+    def vectorised(self) -> None:
+        self.gnn.zero_grad(set_to_none=True)
+        out = self.gnn(self.graph, self.inputs)
+        loss = sum(nll(out[t][0], out[t][1], self.targets[t]) for t in CAT.names)
+        loss.backward()  # type: ignore[union-attr]
+
+    def loop(self) -> None:
+        self.gnn.zero_grad(set_to_none=True)
+        for design, (xs, ys) in zip(self.designs, self.per_design, strict=True):
+            outs = loop_forward(self.gnn, design, xs)
+            loss = sum(nll(m, lv, y) for (m, lv), y in zip(outs, ys, strict=True))
+            loss.backward()  # type: ignore[union-attr]
+
+
+def check_same(work: Workload) -> float:
+    """Largest difference between the two implementations' outputs (same weights)."""
+    with torch.no_grad():
+        out = work.gnn(work.graph, work.inputs)
+        flat = work.graph.unpack({t: out[t][0] for t in CAT.names}, model_out_dims(CAT))
+        diff = 0.0
+        for design, (xs, _), f in zip(work.designs, work.per_design, flat, strict=True):
+            ref = torch.cat([m for m, _ in loop_forward(work.gnn, design, xs)], dim=-1)
+            diff = max(diff, float((ref - f).abs().max()))
+    return diff
+
+
+def inference(threads: int, repeats: int) -> tuple[float, float]:
+    """(vectorised runner, loop) latency [s] for llllll at batch 1 with the policy sizes."""
+    torch.manual_seed(0)
+    net = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), GNNConfig.policy()).eval()
+    design = Design.from_name("llllll")
+    runner = PolicyRunner.from_checkpoint((net, make_manifest("policy", "gnn", CAT, net.config)), design)
+    rng = np.random.default_rng(0)
+    inputs = policy_inputs(design, [rng.normal(size=CAT[m.type].state_dim) for m in design.modules], np.zeros(3))
+    per_module = [torch.from_numpy(x.astype(np.float32))[None] for x in inputs]
+
+    def loop() -> None:
+        with torch.inference_mode():
+            outs = loop_forward(net, design, per_module)
+            [m.numpy().copy() for m, _ in outs]
+
+    n = max(repeats * 100, 200)
+    return timed(lambda: runner.act(inputs), n, warmup=50), timed(loop, n, warmup=50)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed repeats per training figure")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    gnn = ModularGNN(CAT, model_in_dims(CAT), model_out_dims(CAT), GNNConfig())
+    print(f"threads {args.threads}; model GNN {gnn.num_parameters():,} parameters (hidden 350)")
+    rate = matmul_rate(args.threads, 5)
+    print(f"dense matmul (2048^3 float32): {rate / 1e9:.1f} GFLOP/s")
+    speedups = {}
+    for batch in (500, 32):
+        work = Workload(gnn, batch)
+        diff = check_same(work)
+        samples = batch * len(work.designs)
+        tv = timed(work.vectorised, args.repeats)
+        tl = timed(work.loop, args.repeats)
+        speedups[batch] = tl / tv
+        print(f"batch {batch} x 12 designs: vectorised {tv * 1e3:.1f} ms/step = {samples / tv:,.0f} samples/s; "
+              f"loop {tl * 1e3:.1f} ms/step = {samples / tl:,.0f} samples/s; speedup {tl / tv:.2f}x "
+              f"(max output difference {diff:.1e})")
+        if batch == 500:
+            flops = step_flops(gnn, work.graph)
+            print(f"batch 500: {flops / 1e9:.1f} GFLOP per step (matmuls, fwd + bwd); vectorised "
+                  f"{flops / tv / 1e9:.1f} GFLOP/s = {flops / tv / rate:.0%} of the matmul rate; "
+                  f"loop {flops / tl / 1e9:.1f} GFLOP/s = {flops / tl / rate:.0%}")
+    tr, tl = inference(args.threads, args.repeats)
+    print(f"inference llllll batch 1 (policy, hidden 250): runner {tr * 1e3:.3f} ms, loop {tl * 1e3:.3f} ms, "
+          f"speedup {tl / tr:.2f}x")
+    print(f"speedup_b32: {speedups[32]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
