@@ -56,6 +56,8 @@ class DaemonSettings:
     """How long a module has to answer its info query [s]."""
     poses_every: int = 3
     """Log link poses for the 3D view every this many ticks (sim only; 0: never)."""
+    torch_threads: int = 1
+    """Threads torch may use (set on open; 1 is fastest and steadiest at batch 1; 0: leave as is)."""
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,10 @@ class Daemon:
 
     def open(self) -> Daemon:
         s = self.settings
+        if s.torch_threads > 0:
+            import torch
+
+            torch.set_num_threads(s.torch_threads)
         self.session = zenoh.open(router_config(s.zenoh))
         inbox = self.inbox
         self._declared = [

@@ -155,6 +155,8 @@ class ScriptedGoals:
 def run_demo(settings: DemoSettings, policy: PolicySource | None = None) -> dict[str, Any]:
     """Run the demo; return the summary (also what ``--json`` prints)."""
     design = Design.parse(settings.design)
+    if settings.backend not in RIGS:
+        raise ConfigError(f"robotd demo has no backend {settings.backend!r}; choose one of {', '.join(sorted(RIGS))}")
     policy = policy or load_policy_source(settings.policy)
     dt = policy.dt
     velocities = test_goal_velocities(policy.limits, settings.fraction)
