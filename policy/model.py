@@ -214,12 +214,13 @@ class DynamicsModel(nn.Module):
         return total / weight
 
     @torch.no_grad()
-    def multistep_error(self, graph: GraphBatch, states: Mapping[str, Tensor], actions: Mapping[str, Tensor]
-                        ) -> tuple[Tensor, Tensor]:
+    def multistep_error(self, graph: GraphBatch, states: Mapping[str, Tensor], actions: Mapping[str, Tensor],
+                        scale: Mapping[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
         """Mean squared error per predicted step [H] in units of the one-step delta std.
 
-        Returns (model error, constant-baseline error); the baseline predicts
-        no change from the first state.
+        ``scale`` (per type, per dim) defaults to the training data's delta
+        std stored in the model. Returns (model error, constant-baseline
+        error); the baseline predicts no change from the first state.
         """
         horizon = next(iter(actions.values())).shape[0]
         s_hat = {t: states[t][0] for t in self.catalog.names}
@@ -228,10 +229,10 @@ class DynamicsModel(nn.Module):
             s_hat = self.step_types(graph, s_hat, {t: actions[t][k] for t in self.catalog.names})
             m, b = [], []
             for mt in self.catalog.types:
-                scale = self._buf("err_scale", mt.name)
+                unit = self._buf("err_scale", mt.name) if scale is None else scale[mt.name]
                 truth = states[mt.name][k + 1]
-                m.append((state_delta(mt, truth, s_hat[mt.name]) / scale).pow(2).reshape(-1))
-                b.append((state_delta(mt, truth, states[mt.name][0]) / scale).pow(2).reshape(-1))
+                m.append((state_delta(mt, truth, s_hat[mt.name]) / unit).pow(2).reshape(-1))
+                b.append((state_delta(mt, truth, states[mt.name][0]) / unit).pow(2).reshape(-1))
             model_err.append(torch.cat(m).mean())
             base_err.append(torch.cat(b).mean())
         return torch.stack(model_err), torch.stack(base_err)

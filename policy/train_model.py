@@ -11,6 +11,7 @@ module outputs), at a fraction of the cost.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -146,9 +147,10 @@ class ModelTrainer:
     def _fixed_val_batch(self) -> Batch | None:
         if not self.val_data:
             return None
-        rng = np.random.default_rng(self.cfg.seed + 1)
         names = sorted(self.val_data)
-        windows = [self.val_data[m].sample(rng, self.cfg.val_horizon, self.cfg.val_windows) for m in names]
+        # One generator per design: a design's windows do not depend on which others are validated.
+        windows = [self.val_data[m].sample(np.random.default_rng((self.cfg.seed + 1, zlib.crc32(m.encode()))),
+                                           self.cfg.val_horizon, self.cfg.val_windows) for m in names]
         return make_batch(self.model.catalog, self.val_data, names, windows)
 
     def train_step(self) -> float:
@@ -165,7 +167,11 @@ class ModelTrainer:
         return float(loss.detach())
 
     def validate(self) -> dict[str, Any]:
-        """Multi-step validation error per design and against the constant baseline."""
+        """Multi-step validation error per design and against the constant baseline.
+
+        The error unit is each design's validation one-step delta std per
+        dimension, so runs on different training sets compare directly.
+        """
         if self._val_batch is None:
             return {}
         self.model.eval()
@@ -173,7 +179,8 @@ class ModelTrainer:
         names = sorted(self.val_data)
         for g, name in enumerate(names):
             single = self._design_slice(self._val_batch, g, name)
-            err, base = self.model.multistep_error(single.graph, single.states, single.actions)
+            err, base = self.model.multistep_error(single.graph, single.states, single.actions,
+                                                   self._val_scale(single))
             out["designs"][name] = {"error": float(err.mean()), "baseline": float(base.mean()),
                                     "error_per_step": [float(e) for e in err]}
         vals = out["designs"].values()
@@ -181,6 +188,13 @@ class ModelTrainer:
         out["baseline"] = float(np.mean([v["baseline"] for v in vals]))
         self.history.append(out)
         return out
+
+    def _val_scale(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """Error unit: the validation data's own one-step delta std (comparable across models)."""
+        one = {t: v[:2] for t, v in batch.states.items()}
+        stats = normalisation_stats(self.model.catalog, one, {t: v[:1] for t, v in batch.actions.items()})
+        return {t: (stats[t]["out_std"] if t in stats else torch.ones(1)).clamp_min(1e-6)
+                for t in self.model.catalog.names}
 
     def _design_slice(self, batch: Batch, g: int, name: str) -> Batch:
         graph = batch.graph
