@@ -39,7 +39,9 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     if args.max_seconds is not None:
-        threading.Timer(args.max_seconds, stop.set).start()
+        timer = threading.Timer(args.max_seconds, stop.set)
+        timer.daemon = True
+        timer.start()
     logging.getLogger("robotd").warning(
         "robotd run: robot %r, backend %s, %s, listening on %s",
         config.daemon.robot, config.backend.name, policy.description, ", ".join(config.daemon.zenoh.listen),
