@@ -24,11 +24,11 @@ ROBOTD = [sys.executable, "-m", "robotd.cli"]
 REPO = Path(__file__).resolve().parent.parent
 
 
-def write_config(path: Path, endpoint: str, rrd: Path) -> Path:
+def write_config(path: Path, listen: str, rrd: Path) -> Path:
     path.write_text(f"""
 robot = "bench1"
 [zenoh]
-listen = ["{endpoint}"]
+listen = ["{listen}"]
 [backend]
 name = "fake"
 [backend.options]
