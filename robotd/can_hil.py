@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import logging
 import math
+import tempfile
 import threading
+import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,11 +34,16 @@ import numpy as np
 
 from calib.record import ImuCalibration, JointCalibration, ModuleCalibration
 from calib.store import CalibrationStore
+from modules_hw.backend import JointCommand
 from modules_hw.design import Design
 from modules_hw.imu_can import DEFAULT_IMU_NODE_ID
 from modules_hw.odrive_emulator import AxisMechanics, EmulatorConfig, OdriveEmulator, Plant
+from robotd.backends.can import CanBackend
 
-__all__ = ["HilConfig", "BulletPlant", "EmulatedRobot", "emulated_can_robot", "sequential_transports"]
+__all__ = [
+    "HilConfig", "BulletPlant", "EmulatedRobot", "emulated_can_robot", "sequential_transports", "HilCanBackend",
+    "demo_rig",
+]
 
 log = logging.getLogger(__name__)
 
@@ -212,3 +219,66 @@ def _run(robot: EmulatedRobot, stop: threading.Event, config: HilConfig) -> None
     except Exception as exc:  # reported through robot.error; the daemon sees the silence as stale feedback
         log.error("emulated CAN robot stopped: %s", exc)
         robot.error = exc
+
+
+
+class HilCanBackend(CanBackend):
+    """A can backend bundled with its own emulated robot (PyBullet behind emulated ODrives).
+
+    ``close`` also stops the robot. With ``pace_dt`` each ``write`` returns
+    at the next multiple of ``pace_dt`` of wall time (as the sim backend's
+    ``realtime`` does), so a caller that writes in a tight loop still gets
+    one control period of physics per write.
+    """
+
+    def __init__(self, design: Design, *, channel: str = "can0", pace_dt: float | None = None,
+                 config: HilConfig = HilConfig(), plant: Plant | None = None, **options: Any) -> None:
+        self._stack = ExitStack()
+        calib_dir = self._stack.enter_context(tempfile.TemporaryDirectory(prefix="robotd-calib-"))
+        self.robot = self._stack.enter_context(
+            emulated_can_robot(design, channel, plant=plant, config=config, calibration_dir=calib_dir)
+        )
+        options = {"interface": config.interface, "calibration_dir": calib_dir, **options}
+        super().__init__(ground_truth=self.robot.ground_truth, **options)
+        self.pace_dt = pace_dt
+        self._deadline = time.monotonic()
+
+    def activate(self) -> None:
+        super().activate()
+        self._deadline = time.monotonic()
+
+    def write(self, command: JointCommand) -> JointCommand:
+        sent = super().write(command)
+        if self.pace_dt is not None:
+            self._deadline = max(self._deadline + self.pace_dt, time.monotonic())
+            time.sleep(max(0.0, self._deadline - time.monotonic()))
+        return sent
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            self._stack.close()
+
+
+def demo_rig(design: Design, settings: Any) -> Any:
+    """The ``robotd demo`` rig for the ``can`` backend: emulated ODrives + PyBullet on a virtual bus.
+
+    The modules' announcements number node ids as this module does
+    (``modules_hw.agent.descriptors_for`` on bus ``can0``), so the robot is
+    put on the in-process virtual bus ``can0`` under the announced uids,
+    with factory calibration records in a temporary directory. Writes are
+    paced to the control period: the emulated physics runs on the wall clock.
+    """
+    from modules_hw.agent import descriptors_for
+    from robotd.demo import DemoRig
+
+    announced = Design.from_modules([d.node() for d in descriptors_for(design, settings.robot)], design.catalog)
+    backend = HilCanBackend(announced, channel=DEMO_CHANNEL, pace_dt=DEMO_CONTROL_DT)
+    return DemoRig(backend, backend.robot.transports)
+
+
+DEMO_CHANNEL = "can0"
+"""The virtual bus the demo's emulated robot sits on (the channel its descriptors announce)."""
+DEMO_CONTROL_DT = 1.0 / 12.0
+"""Control period the demo's writes are paced to [s] (the paper's and the shipped policy's dt)."""
