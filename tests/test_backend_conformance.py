@@ -30,7 +30,15 @@ def _sim(design: Design) -> tuple[Backend, Transports | None]:
     return create_backend("sim", {}), None
 
 
-BACKENDS: dict[str, Factory] = {"fake": _fake, "sim": _sim}
+def _can(design: Design) -> tuple[Backend, Transports | None]:
+    from robotd.can_hil import HilCanBackend
+
+    # emulated ODrives + PyBullet on the virtual bus "can0" (what descriptors_for announces), paced writes
+    made = HilCanBackend(design, pace_dt=1 / 12)
+    return made, made.robot.transports
+
+
+BACKENDS: dict[str, Factory] = {"fake": _fake, "sim": _sim, "can": _can}
 """Backend name -> factory."""
 
 DESIGN = Design.from_name("wnwwnw")
