@@ -4,8 +4,8 @@ For llllll and wnwwnw: control steps per second on one core through
 ``ModularEnv.step`` (clip, velocity targets, 20 physics steps, read joints
 and base, build module states) and through bare PyBullet on the same world
 (velocity targets + 20 ``stepSimulation`` calls, nothing read back), the
-same smooth random actions from the same reset. Blocks alternate and the
-fastest of several repeats counts, since other processes share the cores.
+same smooth random actions, alternating step by step so both meet the same
+contacts and the same load from other processes.
 Times are CPU seconds of this process (robust to other load). Then
 ``collect`` with 1 and 2 workers on the same rollouts: wall-clock speed-up
 (which other processes on the cores eat into) and total CPU seconds (which
@@ -33,51 +33,54 @@ from sim_backend.env import ModularEnv
 from sim_backend.rollouts import collect, smooth_random_actions
 
 
-def _env_block(env: ModularEnv, actions: np.ndarray) -> float:
-    env.reset(seed=0)
-    start = time.process_time()
-    for u in actions:
-        env.step(u)
-    return time.process_time() - start
+def _interleaved(env: ModularEnv, actions: np.ndarray) -> tuple[float, float]:
+    """CPU seconds of ``env.step`` and of bare PyBullet calls (same control law, nothing read back).
 
-
-def _bare_block(env: ModularEnv, actions: np.ndarray) -> float:
-    """The same world stepped with PyBullet calls only (same control law, nothing read back)."""
+    The two alternate step by step on the same world, so both see the same
+    contacts and the same load from other processes.
+    """
     env.reset(seed=0)
     c, b, idx = env.client, env.body_id, env.joint_indices
-    targets = (np.clip(actions, -1, 1) * env.vmax).tolist()
-    forces = env.force_limit.tolist()
-    substeps = env.config.substeps
-    start = time.process_time()
-    for v in targets:
+    forces, vmax, substeps = env.force_limit.tolist(), env.vmax, env.config.substeps
+    clock = time.process_time
+    env_t = bare_t = 0.0
+    for u in actions:
+        t0 = clock()
+        env.step(u)
+        t1 = clock()
+        v = (np.clip(u, -1, 1) * vmax).tolist()
         p.setJointMotorControlArray(b, idx, p.VELOCITY_CONTROL, targetVelocities=v, forces=forces, physicsClientId=c)
         for _ in range(substeps):
             p.stepSimulation(physicsClientId=c)
-    return time.process_time() - start
+        t2 = clock()
+        env_t, bare_t = env_t + t1 - t0, bare_t + t2 - t1
+    return env_t, bare_t
 
 
 def step_rates(name: str, steps: int, repeats: int) -> tuple[float, float]:
-    """(env steps/s, bare steps/s) for one design, best of ``repeats`` alternating blocks."""
+    """(env steps/s, bare steps/s) for one design, summed over ``repeats`` runs from the same reset."""
     with ModularEnv(Design.from_name(name)) as env:
         actions = smooth_random_actions(np.random.default_rng(0), env.num_joints, T=steps)
-        env_t, bare_t = [], []
+        env_t = bare_t = 0.0
         for _ in range(repeats):
-            env_t.append(_env_block(env, actions))
-            bare_t.append(_bare_block(env, actions))
-    return steps / min(env_t), steps / min(bare_t)
+            e, b = _interleaved(env, actions)
+            env_t, bare_t = env_t + e, bare_t + b
+    return steps * repeats / env_t, steps * repeats / bare_t
 
 
-def _cpu_seconds() -> float:
+def _cpu_seconds() -> tuple[float, float]:
+    """(CPU seconds of this process, of its finished child processes)."""
     own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
 
 
-def collect_timing(designs: list[str], per_joint: int, steps: int, workers: int) -> tuple[float, float]:
-    """(wall seconds, CPU seconds of this process and its workers) of one ``collect``."""
+def collect_timing(designs: list[str], per_joint: int, steps: int, workers: int) -> tuple[float, float, float]:
+    """(wall seconds, CPU seconds of all processes, CPU seconds of this parent process) of one ``collect``."""
     with tempfile.TemporaryDirectory() as out:
-        wall, cpu = time.perf_counter(), _cpu_seconds()
+        wall, (own, kids) = time.perf_counter(), _cpu_seconds()
         collect(designs, per_joint, out, workers=workers, seed=0, T=steps, show_progress=False)
-        return time.perf_counter() - wall, _cpu_seconds() - cpu
+        wall, (own2, kids2) = time.perf_counter() - wall, _cpu_seconds()
+        return wall, own2 - own + kids2 - kids, own2 - own
 
 
 def _plot(rates: dict[str, tuple[float, float]], path: Path) -> None:
@@ -120,10 +123,14 @@ def main() -> None:
     timing = {}
     for workers in (1, 2):
         load = os.getloadavg()[0]
-        wall, cpu = timing[workers] = collect_timing(designs, args.collect_per_joint, 100, workers)
-        print(f"  {workers} worker(s): wall {wall:6.1f} s  CPU {cpu:6.1f} s  load average at start {load:.2f}")
+        wall, cpu, parent = timing[workers] = collect_timing(designs, args.collect_per_joint, 100, workers)
+        print(f"  {workers} worker(s): wall {wall:6.1f} s  CPU {cpu:6.1f} s (parent {parent:5.1f} s)  "
+              f"load average at start {load:.2f}")
     print(f"collect speed-up, 2 workers over 1 (wall): {timing[1][0] / timing[2][0]:.2f}x")
     print(f"CPU seconds, 2 workers / 1 worker (parallel overhead): {timing[2][1] / timing[1][1]:.2f}")
+    serial = timing[2][2] / timing[2][1]
+    bound = timing[1][1] / (timing[2][2] + (timing[2][1] - timing[2][2]) / 2)
+    print(f"serial share (parent CPU) with 2 workers: {serial:.1%}; estimated speed-up on 2 idle cores {bound:.2f}x")
     print(f"load average after: {os.getloadavg()[0]:.2f} (other processes share the cores)")
     if args.plot:
         _plot(rates, args.plot)
