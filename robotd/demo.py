@@ -95,7 +95,14 @@ def _fake_rig(design: Design, settings: DemoSettings) -> DemoRig:
     return DemoRig(create_backend("fake", {}))
 
 
-RIGS: dict[str, Callable[[Design, DemoSettings], DemoRig]] = {"sim": _sim_rig, "fake": _fake_rig}
+def _can_rig(design: Design, settings: DemoSettings) -> DemoRig:
+    from robotd.can_hil import demo_rig  # emulated ODrives + PyBullet behind a virtual CAN bus
+
+    rig: DemoRig = demo_rig(design, settings)
+    return rig
+
+
+RIGS: dict[str, Callable[[Design, DemoSettings], DemoRig]] = {"sim": _sim_rig, "fake": _fake_rig, "can": _can_rig}
 """Backend name -> function building the demo's backend (and any emulated hardware)."""
 
 

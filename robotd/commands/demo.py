@@ -12,7 +12,7 @@ HELP = "run the whole system on this machine: emulated modules, discovery, polic
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--design", default="llllll", help="6-letter design name or JSON tree (default llllll)")
-    p.add_argument("--backend", default="sim", help="backend: sim (PyBullet, default) or fake")
+    p.add_argument("--backend", default="sim", help="backend: sim (PyBullet, default), can (emulated ODrives on a virtual CAN bus) or fake")
     p.add_argument("--hotplug", action="store_true", help="unplug a module mid-run and carry on")
     p.add_argument("--hotplug-port", type=int, default=2, help="body port of the module to unplug (default 2)")
     p.add_argument("--segment-seconds", type=float, default=4.0, help="seconds per goal segment (default 4)")
