@@ -286,3 +286,22 @@ def test_neighbouring_wheels_collide_unless_self_collision_is_off() -> None:
 
     assert front_pair_touches(SimConfig())
     assert not front_pair_touches(SimConfig(self_collision=False))
+
+
+def test_random_actions_keep_the_physics_finite_and_bounded_on_every_training_design() -> None:
+    from modules_hw.design import training_designs
+    from sim_backend.rollouts import smooth_random_actions
+
+    for name in training_designs():
+        with ModularEnv(Design.from_name(name), start_noise=True) as env:
+            env.reset(seed=7)
+            for u in smooth_random_actions(np.random.default_rng(7), env.num_joints, T=30):
+                result = env.step(u)
+            state = env.flat_state()
+            assert np.all(np.isfinite(state)), name
+            base = env.base_state()
+            assert np.abs(base[6:9]).max() < 3.0 and np.abs(base[9:12]).max() < 15.0, (name, base)
+            q, dq, tau = env.joint_state()
+            assert np.all(np.abs(dq) <= env.vmax * 1.5 + 0.5), (name, dq)
+            assert np.all(np.abs(tau) <= env.force_limit + 1e-6), (name, tau)
+            assert isinstance(result.terminated, bool)
