@@ -42,7 +42,7 @@ from robotd.backends.can import CanBackend
 
 __all__ = [
     "HilConfig", "BulletPlant", "EmulatedRobot", "emulated_can_robot", "sequential_transports", "HilCanBackend",
-    "demo_rig",
+    "demo_rig", "announced_design",
 ]
 
 log = logging.getLogger(__name__)
@@ -261,6 +261,18 @@ class HilCanBackend(CanBackend):
             self._stack.close()
 
 
+def announced_design(design: Design, robot: str) -> Design:
+    """``design`` under the uids its emulated module agents announce (``modules_hw.agent.descriptors_for``).
+
+    Their node ids follow joint order from 1, as :func:`sequential_transports` numbers them, so
+    ``emulated_can_robot(announced_design(d, robot), channel, ...)`` is the hardware behind those agents
+    (``robotd modules`` on a vcan or real bus: ``HilConfig(interface="socketcan")``).
+    """
+    from modules_hw.agent import descriptors_for
+
+    return Design.from_modules([d.node() for d in descriptors_for(design, robot)], design.catalog)
+
+
 def demo_rig(design: Design, settings: Any) -> Any:
     """The ``robotd demo`` rig for the ``can`` backend: emulated ODrives + PyBullet on a virtual bus.
 
@@ -270,11 +282,9 @@ def demo_rig(design: Design, settings: Any) -> Any:
     with factory calibration records in a temporary directory. Writes are
     paced to the control period: the emulated physics runs on the wall clock.
     """
-    from modules_hw.agent import descriptors_for
     from robotd.demo import DemoRig
 
-    announced = Design.from_modules([d.node() for d in descriptors_for(design, settings.robot)], design.catalog)
-    backend = HilCanBackend(announced, channel=DEMO_CHANNEL, pace_dt=DEMO_CONTROL_DT)
+    backend = HilCanBackend(announced_design(design, settings.robot), channel=DEMO_CHANNEL, pace_dt=DEMO_CONTROL_DT)
     return DemoRig(backend, backend.robot.transports)
 
 

@@ -52,3 +52,13 @@ def test_sequential_transports_shape() -> None:
         "p1": {"can": {"bus": "can0", "node_ids": [1, 2, 3]}},
         "p6": {"can": {"bus": "can0", "node_ids": [4, 5]}},
     }
+
+
+def test_announced_design_matches_the_agents_node_ids() -> None:
+    from modules_hw.agent import descriptors_for
+    from robotd.can_hil import announced_design
+
+    design = Design.from_name("lwnnwl")
+    announced = announced_design(design, "r1")
+    agents = {d.uid: dict(d.transport) for d in descriptors_for(design, "r1")}
+    assert sequential_transports(announced, "can0") == agents
