@@ -280,8 +280,10 @@ class PlanConfig:
     """Cost weights and targets."""
     linearize: Mode = "rev"
     """How the model is differentiated (``rev``, ``fwd`` or ``fd``; see :mod:`policy.linearize`)."""
-    chunk: int | None = 4
-    """Basis directions per batched Jacobian call (4 was fastest on 2 CPU cores); None: all at once."""
+    chunk: int | None = 8
+    """Basis directions per batched Jacobian call (bounds memory); None: all at once."""
+    low_precision: bool = False
+    """Linearise with bfloat16 matrix products (faster, about 1e-2 relative error; see policy.linearize)."""
 
 
 @dataclass
@@ -328,7 +330,7 @@ def plan(
         raise CostError(f"seeds must be [T={config.horizon}, B={batch}, m={m}], got {tuple(seeds.shape)}")
     prev = start_states.new_zeros(batch, m) if prev_actions is None else prev_actions.to(dtype)
     cost = paper_cost(design, start_states, goals, config.horizon, config.cost, t0)
-    dyn = PreviousControl(f, n, config.linearize, config.chunk)
+    dyn = PreviousControl(f, n, config.linearize, config.chunk, config.low_precision)
     z0 = torch.cat([start_states, prev], -1)
     mask = design_angle_mask(design, m).to(start_states.device)
     res = solve(dyn, cost, z0, seeds.to(dtype), config.ddp, dyn.jacobians, mask)

@@ -112,6 +112,14 @@ class DDPConfig:
     """Largest mu; trajectories that would need more keep their controls."""
     reg_factor: float = 2.0
     """Tassa's delta_0 of the quadratic regularisation schedule."""
+    relinearize_tol: float = 1e-4
+    """A trajectory whose last step lowered its cost by less than this fraction keeps its Jacobians.
+
+    A rejected step leaves the trajectory unchanged, so its Jacobians are
+    still exact; after a tiny step they are nearly so. Steps are accepted
+    on the exactly evaluated cost either way. 0: relinearise every changed
+    trajectory.
+    """
     backward_retries: int = 8
     """Backward passes tried with growing mu before giving up on a trajectory this iteration."""
     qp_iterations: int = 10
@@ -149,7 +157,7 @@ class DDPResult:
     reg: Tensor
     """Final regularisation per trajectory ``[B]``."""
     timings: dict[str, float] = field(default_factory=dict)
-    """Seconds spent per phase (linearize, cost, backward, forward)."""
+    """Seconds spent per phase (linearize, cost, backward, forward) and ``linearized_points``."""
 
 
 def rollout(f: Dynamics, x0: Tensor, u: Tensor) -> Tensor:
@@ -337,6 +345,20 @@ def _linearize(lin: Linearizer, x: Tensor, u: Tensor, dtype: torch.dtype) -> tup
     return a.reshape(steps - 1, batch, n, n).to(dtype), b.reshape(steps - 1, batch, n, m).to(dtype)
 
 
+def _relinearize(
+    lin: Linearizer, x: Tensor, u: Tensor, dtype: torch.dtype, fresh: Tensor, a: Tensor, b: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Jacobians at every step, recomputed only for the trajectories marked ``fresh``."""
+    if bool(fresh.all()):
+        return _linearize(lin, x, u, dtype)
+    idx = fresh.nonzero()[:, 0]
+    if idx.numel() > 0:
+        a_new, b_new = _linearize(lin, x[:, idx], u[:, idx], dtype)
+        a, b = a.clone(), b.clone()
+        a[:, idx], b[:, idx] = a_new, b_new
+    return a, b
+
+
 def _as_dtype(q: CostQuadratic, dtype: torch.dtype) -> CostQuadratic:
     return CostQuadratic(*(t.to(dtype) for t in (q.lx, q.lu, q.lxx, q.luu, q.lux)))
 
@@ -357,7 +379,8 @@ def solve(
     """
     _checked(x0, u_init)
     lin = linearizer or (lambda x, u: jacobians(f, x, u))
-    cfg, clock = config, {"linearize": 0.0, "cost": 0.0, "backward": 0.0, "forward": 0.0}
+    cfg, clock = config, {"linearize": 0.0, "cost": 0.0, "backward": 0.0, "forward": 0.0,
+                                         "linearized_points": 0.0}
     lower, upper = _bounds(cfg.lower, u_init[0]), _bounds(cfg.upper, u_init[0])
     low_d, up_d = lower.to(cfg.dtype), upper.to(cfg.dtype)
     alphas = torch.tensor(cfg.alphas, dtype=x0.dtype, device=x0.device)
@@ -367,13 +390,16 @@ def solve(
         x = rollout(f, x0, u)
         j = cost.value(x, u)
     history, accepted = [j], []
+    fresh = torch.ones(batch, dtype=torch.bool, device=x0.device)
+    a = b = torch.empty(0)
     mu = torch.full((batch,), cfg.reg_init, dtype=cfg.dtype, device=x0.device)
     delta = torch.ones_like(mu)
     k_prev = torch.zeros_like(u, dtype=cfg.dtype)
     gains = _Gains(k_prev, torch.zeros(*u.shape, x.shape[-1], dtype=cfg.dtype), torch.ones_like(mu, dtype=torch.bool))
     for _ in range(cfg.iterations):
         t0 = time.perf_counter()
-        a, b = _linearize(lin, x, u, cfg.dtype)
+        clock["linearized_points"] += float(fresh.sum()) * (u.shape[0] - 1)
+        a, b = _relinearize(lin, x, u, cfg.dtype, fresh, a, b)
         t1 = time.perf_counter()
         with torch.no_grad():
             q = _as_dtype(cost.quadratic(x, u), cfg.dtype)
@@ -385,6 +411,7 @@ def solve(
             best = torch.argmin(js, dim=0)
             j_best = js[best, idx]
             take = (j_best < j) & gains.ok
+            fresh = take & (j - j_best > cfg.relinearize_tol * j.abs())
             x = torch.where(take[None, :, None], xs[best, :, idx].transpose(0, 1), x)
             u = torch.where(take[None, :, None], us[best, :, idx].transpose(0, 1), u)
             j = torch.where(take, j_best, j)

@@ -96,15 +96,25 @@ def finite_difference_jacobians(f: _Fn, x: Tensor, u: Tensor, eps: float = 1e-3)
     return jac[..., :n], jac[..., n:]
 
 
-def jacobians(f: _Fn, x: Tensor, u: Tensor, mode: Mode = "rev", chunk: int | None = None) -> tuple[Tensor, Tensor]:
+def jacobians(
+    f: _Fn, x: Tensor, u: Tensor, mode: Mode = "rev", chunk: int | None = 8, low_precision: bool = False
+) -> tuple[Tensor, Tensor]:
     """``A = df/dx [N, n, n]`` and ``B = df/du [N, n, m]`` at every row of ``x [N, n]``, ``u [N, m]``.
 
     ``f`` must treat rows independently and be composable with ``torch.func``
     (no in-place updates of its inputs, no data-dependent Python control
     flow). ``chunk`` bounds how many basis directions are processed at once
-    (memory); ``None`` does all of them in one batched call.
+    (memory and cache use); ``None`` does all of them in one batched call.
+    ``low_precision`` runs the model's matrix products in bfloat16
+    (``torch.autocast``): about 3x faster on CPUs with AMX, at about 1e-2
+    relative error in ``B``; the solver still only accepts steps that lower
+    the exactly evaluated cost.
     """
     _check(x, u)
+    if low_precision:
+        with torch.autocast(x.device.type, dtype=torch.bfloat16):
+            a, b = jacobians(f, x, u, mode, chunk)
+        return a.to(x.dtype), b.to(x.dtype)
     if mode == "rev":
         return _jac_rev(f, x.detach(), u.detach(), chunk)
     if mode == "fwd":
@@ -128,8 +138,10 @@ class PreviousControl:
     """Dimension of the plain state."""
     mode: Mode = "rev"
     """How :meth:`jacobians` differentiates ``f``."""
-    chunk: int | None = None
+    chunk: int | None = 8
     """Basis directions per batched call (memory bound); None: all at once."""
+    low_precision: bool = False
+    """Differentiate with bfloat16 matrix products (see :func:`jacobians`)."""
 
     def __call__(self, z: Tensor, u: Tensor) -> Tensor:
         return torch.cat([self.f(z[:, : self.n], u), u], -1)
@@ -137,7 +149,7 @@ class PreviousControl:
     def jacobians(self, z: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
         """Block Jacobians ``[N, n+m, n+m]`` and ``[N, n+m, m]``."""
         n, rows, m = self.n, z.shape[0], u.shape[-1]
-        a, b = jacobians(self.f, z[:, :n], u, self.mode, self.chunk)
+        a, b = jacobians(self.f, z[:, :n], u, self.mode, self.chunk, self.low_precision)
         a_aug = a.new_zeros(rows, n + m, n + m)
         a_aug[:, :n, :n] = a
         b_aug = torch.cat([b, torch.eye(m, dtype=b.dtype, device=b.device).expand(rows, m, m)], 1)

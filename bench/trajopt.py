@@ -1,0 +1,187 @@
+"""Batched box-DDP on the learned model against mpc.pytorch, same model, same cost.
+
+One solve: 64 trajectories of llllll, T = 20, 12 iterations, controls in
+[-1, 1], the paper's cost (policy.cost.paper_cost), goals from the paper's
+training distribution, starts at rest with joint noise. The model is a
+``DynamicsModel`` around a randomly initialised ``ModularGNN`` at the
+paper's sizes (hidden 350, internal 100, message 50, N_int 2), with its
+output scale set so that one step moves each state entry by about
+``--delta-scale`` (a random network at unit scale would throw the robot
+around by radians per step).
+
+mpc.pytorch gets the same dynamics (an ``nn.Module``), its own autograd
+linearisation (``GradMethods.AUTO_DIFF``), the cost as its ``QuadCost``
+(exact: the paper's cost is quadratic; yaw stays far from +-pi so no
+wrapping is needed) and its own slew-rate penalty with the previous
+control. Both final control sequences are scored with the same cost on
+the same rollout.
+
+    .venv/bin/pip install --no-deps mpc==0.0.6   # the comparison, optional
+    .venv/bin/python bench/trajopt.py [--batch 64] [--iterations 12] [--hidden 350]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from modules_hw.catalog import DEFAULT_CATALOG
+from modules_hw.design import Design
+from policy.cost import CostConfig, PlanConfig, ResidualCost, paper_cost, plan
+from policy.data import synthetic_rollouts
+from policy.ddp import DDPConfig, rollout
+from policy.gnn import GNNConfig, ModularGNN
+from policy.goals import sample_goal_velocities, velocity_to_displacement
+from policy.layouts import model_in_dims, model_out_dims
+from policy.linearize import ModelDynamics, PreviousControl, jacobians
+from policy.model import DynamicsModel
+from policy.train_model import ModelTrainer, TrainConfig
+
+
+def make_model(hidden: int, train_steps: int, design: Design, seed: int) -> tuple[DynamicsModel, str]:
+    """A GNN model at the paper's sizes, briefly trained on the synthetic system of ``policy.data``."""
+    torch.manual_seed(seed)
+    cat = DEFAULT_CATALOG
+    model = DynamicsModel(cat, ModularGNN(cat, model_in_dims(cat), model_out_dims(cat), GNNConfig(hidden=hidden)))
+    data = synthetic_rollouts(design, episodes=200, steps=40, seed=seed)
+    train, val = data.split(0.1, seed=seed)
+    cfg = TrainConfig(steps=train_steps, batch_per_design=128, seq_start=2, seq_max=2, designs_start=1,
+                      val_every=max(train_steps, 1), val_horizon=4, val_windows=100, seed=seed)
+    trainer = ModelTrainer(model, {design.label(): train}, {design.label(): val}, cfg)
+    trainer.fit_normalisation()
+    t0 = time.perf_counter()
+    result = trainer.run(train_steps, progress=True) if train_steps > 0 else trainer.validate()
+    note = (f"trained {train_steps} steps on the synthetic system in {time.perf_counter() - t0:.0f} s, "
+            f"4-step val error {result.get('error', float('nan')):.3f} "
+            f"(constant baseline {result.get('baseline', float('nan')):.3f})")
+    return model.eval().requires_grad_(False), note
+
+
+def start_states(design: Design, batch: int, rng: np.random.Generator) -> Tensor:
+    parts = []
+    for node in design.modules:
+        mtype = design.catalog[node.type]
+        s = np.zeros((batch, mtype.state_dim))
+        if mtype.floating_base:
+            s[:, mtype.state_fields.index("z")] = 0.2  # the synthetic system rides at 0.2 m
+            s[:, mtype.state_fields.index("yaw")] = rng.uniform(-0.5, 0.5, batch)
+        else:
+            angled = [j for j in mtype.joints if not j.continuous]
+            for i, jt in enumerate(angled):
+                s[:, i] = jt.nominal + rng.uniform(-math.pi / 8, math.pi / 8, batch)
+        parts.append(s)
+    return torch.tensor(np.concatenate(parts, 1), dtype=torch.float32)
+
+
+def time_linearisation(f: ModelDynamics, x: Tensor, u: Tensor) -> None:
+    print(f"linearisation at {x.shape[0]} points (n = {x.shape[1]}, m = {u.shape[1]}):")
+    for mode, chunk in (("rev", None), ("rev", 4), ("fwd", 4)):
+        t0 = time.perf_counter()
+        jacobians(f, x, u, mode, chunk)  # type: ignore[arg-type]
+        print(f"  {mode:3s} chunk {chunk!s:4s}: {time.perf_counter() - t0:7.2f} s")
+
+
+class _Dx(nn.Module):
+    """The model's mean as an nn.Module for mpc.pytorch."""
+
+    def __init__(self, f: ModelDynamics) -> None:
+        super().__init__()
+        self.f = f
+
+    def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        return self.f(x, u)
+
+
+def run_mpc_pytorch(f: ModelDynamics, cost: ResidualCost, no_slew: ResidualCost, x0: Tensor,
+                    prev: Tensor, horizon: int, iterations: int, slew: float) -> tuple[Tensor, float] | None:
+    try:
+        from mpc import mpc as mpc_lib
+    except ImportError:
+        print("mpc.pytorch is not installed: .venv/bin/pip install --no-deps mpc==0.0.6 to compare")
+        return None
+    n, m, batch = f.state_dim, f.action_dim, x0.shape[0]
+    c_full, c_lin = no_slew.quad_cost()
+    keep = torch.cat([torch.arange(n), torch.arange(n + m, n + 2 * m)])  # [x, u]: drop u_prev
+    big_c = c_full[:, :, keep][:, :, :, keep].contiguous()
+    small_c = c_lin[:, :, keep].contiguous()
+    solver = mpc_lib.MPC(
+        n, m, horizon, u_lower=-1.0, u_upper=1.0, lqr_iter=iterations,
+        grad_method=mpc_lib.GradMethods.AUTO_DIFF, exit_unconverged=False, detach_unconverged=False,
+        backprop=False, verbose=-1, n_batch=batch, slew_rate_penalty=2.0 * slew, prev_ctrl=prev,
+        u_init=torch.zeros(horizon, batch, m),
+    )
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, u, _ = solver(x0, mpc_lib.QuadCost(big_c, small_c), _Dx(f))
+    return u.detach(), time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--design", default="llllll")
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--horizon", type=int, default=20)
+    ap.add_argument("--iterations", type=int, default=12)
+    ap.add_argument("--hidden", type=int, default=350, help="model hidden width (paper: 350)")
+    ap.add_argument("--train-steps", type=int, default=150, help="brief model training (0: random weights)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
+    ap.add_argument("--chunk", type=int, default=8)
+    ap.add_argument("--bf16", action="store_true", help="linearise with bfloat16 matrix products")
+    ap.add_argument("--mode", default="rev", choices=["rev", "fwd", "fd"])
+    ap.add_argument("--skip-mpc", action="store_true")
+    ap.add_argument("--relinearize-tol", type=float, default=DDPConfig().relinearize_tol)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    design = Design.from_name(args.design)
+    model, note = make_model(args.hidden, args.train_steps, design, seed=0)
+    print(note)
+    f = ModelDynamics(model, design)
+    rng = np.random.default_rng(0)
+    x0 = start_states(design, args.batch, rng)
+    goals = torch.tensor(velocity_to_displacement(sample_goal_velocities(rng, args.batch)), dtype=torch.float32)
+    prev = torch.zeros(args.batch, f.action_dim)
+    print(f"{design.label()}: n = {f.state_dim}, m = {f.action_dim}, B = {args.batch}, T = {args.horizon}, "
+          f"{args.iterations} iterations, model hidden {args.hidden} "
+          f"({sum(p.numel() for p in model.parameters())} parameters), threads {args.threads}")
+    cfg = PlanConfig(horizon=args.horizon, ddp=DDPConfig(iterations=args.iterations, relinearize_tol=args.relinearize_tol), linearize=args.mode,
+                     chunk=args.chunk, low_precision=args.bf16)
+    ours = plan(model, design, x0, goals, config=cfg)  # warm-up excluded below
+    t0 = time.perf_counter()
+    ours = plan(model, design, x0, goals, config=cfg)
+    t_ours = time.perf_counter() - t0
+    cost = paper_cost(design, x0, goals, args.horizon, cfg.cost)
+    dyn = PreviousControl(f, f.state_dim)
+    z0 = torch.cat([x0, prev], -1)
+
+    def score(u: Tensor) -> float:
+        return float(cost.value(rollout(dyn, z0, u), u).mean())
+
+    seed_cost = score(torch.zeros(args.horizon, args.batch, f.action_dim))
+    print(f"seed (zeros) mean cost {seed_cost:.4f}")
+    print(f"ours: mean final cost {score(ours.actions):.4f}, {t_ours:.2f} s  "
+          + ", ".join(f"{k} {v:.2f}" for k, v in ours.timings.items()))
+    if args.skip_mpc:
+        print("speedup_vs_mpc_pytorch: n/a (skipped)")
+        return
+    no_slew = paper_cost(design, x0, goals, args.horizon, replace(cfg.cost, slew=0.0))
+    got = run_mpc_pytorch(f, cost, no_slew, x0, prev, args.horizon, args.iterations, CostConfig().slew)
+    if got is None:
+        print("speedup_vs_mpc_pytorch: n/a (mpc not installed)")
+        return
+    u_mpc, t_mpc = got
+    j_ours, j_mpc = score(ours.actions), score(u_mpc.clamp(-1, 1))
+    print(f"mpc.pytorch: mean final cost {j_mpc:.4f}, {t_mpc:.2f} s")
+    print(f"final cost ours / mpc.pytorch: {j_ours / j_mpc:.4f}")
+    print(f"speedup_vs_mpc_pytorch: {t_mpc / t_ours:.2f}")
+
+
+if __name__ == "__main__":
+    main()
