@@ -253,3 +253,18 @@ def test_hostile_node_ids_refused(robot: EmulatedRobot, bad: list[object]) -> No
     transports["p1"] = {"can": {"bus": "x", "node_ids": bad}}
     with pytest.raises(BackendFault, match="node id"):
         CanBackend(interface="virtual").configure(DESIGN, transports)
+
+
+def test_registry_builds_it_from_config_options(robot: EmulatedRobot) -> None:
+    from robotd.backends import create_backend
+    from robotd.errors import ConfigError
+
+    backend = create_backend("can", {"interface": "virtual", "calibration_dir": str(robot.calibration_dir),
+                                     "feedback_timeout_s": 0.2})
+    assert isinstance(backend, CanBackend) and backend.config.feedback_timeout_s == 0.2
+    backend.configure(DESIGN, robot.transports)
+    backend.close()
+    with pytest.raises(ConfigError, match="feedback_timeout"):
+        create_backend("can", {"feedback_timeout": 0.2})
+    with pytest.raises(ConfigError, match="positive"):
+        create_backend("can", {"feedback_timeout_s": 0})

@@ -45,6 +45,7 @@ from modules_hw.backend import Backend, BackendFault, Feedback, ImuReading, Join
 from modules_hw.design import Design
 from robotd.backends.can_feedback import BitCounter, FeedbackCache, FrameLog
 from robotd.backends.can_layout import can_layout
+from robotd.errors import ConfigError
 
 __all__ = ["CanBackendConfig", "CanBackend"]
 
@@ -73,6 +74,13 @@ class CanBackendConfig:
     """Activate modules without a calibration record (identity conversion). Never on a real robot."""
     can_log: str | None = None
     """Write every frame sent and received to this candump ``.log`` file."""
+
+    def __post_init__(self) -> None:
+        for name in ("feedback_timeout_s", "heartbeat_timeout_s", "startup_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"can backend option {name} must be positive, not {getattr(self, name)!r}")
+        if not (isinstance(self.bitrate, int) and self.bitrate > 0):
+            raise ConfigError(f"can backend option bitrate must be a positive integer [bit/s], not {self.bitrate!r}")
 
 
 class CanBackend(Backend):
