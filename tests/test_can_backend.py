@@ -268,3 +268,23 @@ def test_registry_builds_it_from_config_options(robot: EmulatedRobot) -> None:
         create_backend("can", {"feedback_timeout": 0.2})
     with pytest.raises(ConfigError, match="positive"):
         create_backend("can", {"feedback_timeout_s": 0})
+
+
+def test_bad_calibration_file_is_a_fault_not_a_crash(robot: EmulatedRobot, tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "p1.json").write_text("{broken")
+    with pytest.raises(BackendFault, match="p1.json"):
+        make_backend(robot, calibration_dir=str(bad))
+
+
+def test_can_log_spans_a_design_change(robot: EmulatedRobot, tmp_path: Path) -> None:
+    path = tmp_path / "frames.log"
+    backend = make_backend(robot, can_log=str(path))
+    backend.write(JointCommand(np.zeros(DESIGN.num_joints), np.zeros(DESIGN.num_joints)))
+    smaller = Design.from_modules([m for m in DESIGN.modules if m.uid != "p6"])
+    backend.configure(smaller, {uid: t for uid, t in robot.transports.items() if uid != "p6"})
+    backend.write(JointCommand(np.zeros(smaller.num_joints), np.zeros(smaller.num_joints)))
+    backend.close()
+    sent = [m for m in can.LogReader(str(path)) if m.arbitration_id & 0x1F == od.Cmd.SET_INPUT_VEL]
+    assert len(sent) >= DESIGN.num_joints + smaller.num_joints

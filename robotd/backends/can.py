@@ -114,9 +114,12 @@ class CanBackend(Backend):
         self._close_buses()
         self._design = design
         self._layout = layout = can_layout(design, transports, self.config.channel)
-        self._load_calibration(design)
+        try:
+            self._load_calibration(design)
+        except CalibrationError as exc:
+            raise BackendFault(f"calibration: {exc}") from exc
         self._vmax, self._effort = _limits(design)
-        if self.config.can_log:
+        if self.config.can_log and self._log is None:  # one log for the backend's life, across designs
             self._log = FrameLog(self.config.can_log)
         try:
             for name in sorted(set(layout.bus) | ({layout.imu[0]} if layout.imu else set())):
@@ -347,13 +350,14 @@ class CanBackend(Backend):
             notifier.stop()
         for bus in self._buses.values():
             bus.shutdown()
-        if self._log is not None:
-            self._log.stop()
-        self._notifiers, self._buses, self._caches, self._log = [], {}, {}, None
+        self._notifiers, self._buses, self._caches = [], {}, {}
 
     def close(self) -> None:
         self.deactivate()
         self._close_buses()
+        if self._log is not None:
+            self._log.stop()
+            self._log = None
         self._design = None
 
 
