@@ -288,3 +288,41 @@ def test_can_log_spans_a_design_change(robot: EmulatedRobot, tmp_path: Path) -> 
     backend.close()
     sent = [m for m in can.LogReader(str(path)) if m.arbitration_id & 0x1F == od.Cmd.SET_INPUT_VEL]
     assert len(sent) >= DESIGN.num_joints + smaller.num_joints
+
+
+def test_two_buses(tmp_path: Path) -> None:
+    import threading
+
+    from modules_hw.odrive_emulator import AxisMechanics, OdriveEmulator
+
+    design = Design.from_name("lnnnnw")
+    chans = [f"a-{uuid.uuid4().hex[:6]}", f"b-{uuid.uuid4().hex[:6]}"]
+    buses = [can.Bus(interface="virtual", channel=c) for c in chans]
+    plants = [FirstOrderPlant(3), FirstOrderPlant(2)]
+    emus = [OdriveEmulator(buses[0], plants[0], [(n, AxisMechanics()) for n in (1, 2, 3)], imu_node_id=63),
+            OdriveEmulator(buses[1], plants[1], [(n, AxisMechanics()) for n in (1, 2)])]  # same ids, other bus
+    stop = threading.Event()
+    threads = [threading.Thread(target=e.run, args=(stop, 1 / 240)) for e in emus]
+    for t in threads:
+        t.start()
+    transports: dict[str, Any] = {"body": {"can": {"bus": chans[0], "imu_node_id": 63}},
+                  "p1": {"can": {"bus": chans[0], "node_ids": [1, 2, 3]}},
+                  "p6": {"can": {"bus": chans[1], "node_ids": [1, 2]}}}
+    try:
+        backend = CanBackend(interface="virtual", allow_uncalibrated=True)
+        backend.configure(design, transports)
+        backend.activate()
+        target = np.array([0.1, 0.2, 0.3, -0.4, -0.5])
+        for _ in range(3):
+            backend.write(JointCommand(target, np.zeros(5)))
+            time.sleep(TICK)
+        fb = backend.read()
+        assert fb.velocity == pytest.approx(target, abs=0.02)
+        assert plants[1].velocity == pytest.approx(target[3:], abs=0.02)
+        backend.close()
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+        for b in buses:
+            b.shutdown()

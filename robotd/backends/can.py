@@ -276,17 +276,19 @@ class CanBackend(Backend):
 
     def _check_axes(self, s: dict[str, np.ndarray]) -> None:
         now, cfg, lay = time.monotonic(), self.config, self._layout
-        for i, (bus, node) in enumerate(zip(lay.bus, lay.node, strict=True)):
-            who = f"{self._joint_names[i]} ({bus}:node {node})"
-            if now - s["t_enc"][i] > cfg.feedback_timeout_s:
-                raise BackendFault(f"{who}: encoder feedback {now - s['t_enc'][i]:.3f} s old (stale)")
-            if now - s["t_hb"][i] > cfg.heartbeat_timeout_s:
-                raise BackendFault(f"{who}: heartbeat {now - s['t_hb'][i]:.3f} s old (stale)")
-            if s["err"][i]:
-                raise BackendFault(f"{who}: axis error {od.AxisError(int(s['err'][i]))!r}")
-            left = s["state"][i] != od.AxisState.CLOSED_LOOP_CONTROL and s["t_hb"][i] > self._activated_at + 0.05
-            if self._active and left:
-                raise BackendFault(f"{who}: axis left closed loop (state {int(s['state'][i])})")
+        enc_age, hb_age = now - s["t_enc"], now - s["t_hb"]
+        left = (s["state"] != od.AxisState.CLOSED_LOOP_CONTROL) & (s["t_hb"] > self._activated_at + 0.05)
+        checks = (
+            (enc_age > cfg.feedback_timeout_s, lambda i: f"encoder feedback {enc_age[i]:.3f} s old (stale)"),
+            (hb_age > cfg.heartbeat_timeout_s, lambda i: f"heartbeat {hb_age[i]:.3f} s old (stale)"),
+            (s["err"] != 0, lambda i: f"axis error {od.AxisError(int(s['err'][i]))!r}"),
+            (left & self._active, lambda i: f"axis left closed loop (state {int(s['state'][i])})"),
+        )
+        for bad, why in checks:
+            if bad.any():
+                i = int(np.argmax(bad))
+                others = f" (and {int(bad.sum()) - 1} more)" if bad.sum() > 1 else ""
+                raise BackendFault(f"{self._joint_names[i]} ({lay.bus[i]}:node {lay.node[i]}): {why(i)}{others}")
         if lay.imu and now - self._caches[lay.imu[0]].snapshot().t_imu > cfg.feedback_timeout_s:
             raise BackendFault(f"IMU ({lay.imu[0]}:node {lay.imu[1]}): no rate frame for {cfg.feedback_timeout_s} s")
 
@@ -295,11 +297,19 @@ class CanBackend(Backend):
     def _merged(self) -> dict[str, np.ndarray]:
         """Per-joint feedback, each joint from the cache of its own bus."""
         snaps = {name: c.snapshot() for name, c in self._caches.items()}
-        idx = np.arange(len(self._layout.node))
-        pick = lambda f: np.array([getattr(snaps[b], f)[i] for i, b in zip(idx, self._layout.bus, strict=True)])  # noqa: E731
         keys = {"pos": "pos_rev", "vel": "vel_rev_s", "torque": "torque", "t_enc": "t_encoder",
                 "t_hb": "t_heartbeat", "err": "axis_error", "state": "axis_state"}
-        return {k: pick(f) for k, f in keys.items()}
+        if len(snaps) == 1:  # the usual case: every joint on one bus
+            only = next(iter(snaps.values()))
+            return {k: getattr(only, f) for k, f in keys.items()}
+        bus = np.array(self._layout.bus)
+        out = {}
+        for k, f in keys.items():
+            merged = np.array(getattr(next(iter(snaps.values())), f))
+            for name, snap in snaps.items():
+                merged = np.where(bus == name, getattr(snap, f), merged)
+            out[k] = merged
+        return out
 
     def _imu(self) -> tuple[np.ndarray, np.ndarray]:
         if self._layout.imu is None:
@@ -327,7 +337,7 @@ class CanBackend(Backend):
     @property
     def _joint_names(self) -> list[str]:
         assert self._design is not None
-        return self._design.joint_names()
+        return self._design.joint_names()  # only on the way to a fault
 
     def _send(self, bus: str, frame: od.OdriveFrame) -> None:
         msg = od.encode(frame)
