@@ -23,12 +23,12 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from modules_hw.design import Design
-from policy.goals import DEFAULT_LIMITS, GoalLimits, test_goal_velocities
+from policy.goals import DEFAULT_LIMITS, GoalLimits, test_goal_velocities, velocity_to_displacement
 
 __all__ = [
     "METRIC_WEIGHTS",
@@ -160,6 +160,22 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
             flips += int(flipped)
             scores.append(velocity_matching(np.array(base), goal, env.dt))
     return DesignResult(design.label(), tuple(scores), flips)
+
+
+def runner_controller(runner: Any) -> Controller:
+    """A :class:`Controller` from a bound :class:`policy.runtime.PolicyRunner` (velocity set points only)."""
+    from policy.layouts import policy_inputs
+
+    design: Design = runner.design
+    limits = runner.limits
+    joints = [design.catalog[m.type].num_joints for m in design.modules]
+
+    def control(module_states: Sequence[np.ndarray], goal_velocity: np.ndarray) -> np.ndarray:
+        goal = velocity_to_displacement(goal_velocity, limits)
+        outs = runner.act(policy_inputs(design, module_states, goal))
+        return np.clip(np.concatenate([o[:j] for o, j in zip(outs, joints, strict=True)]), -1.0, 1.0)
+
+    return control
 
 
 def _evaluate_one(name: str, factory: ControllerFactory, settings: EvalSettings) -> DesignResult:

@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 
 from modules_hw.design import DesignError, design_set
 from modules_hw.errors import RobotdError
+from policy.gnn import GNNConfig
 
 __all__ = [
     "TrainConfigError",
@@ -60,6 +61,8 @@ class ModelConfig:
     """Message width."""
     lstm_hidden: int = 50
     """Hidden width of the LSTM-style update cell."""
+    mlp_layers: int = 2
+    """Hidden layers of each MLP (input, update, output)."""
     n_int: int = 2
     """Internal propagation steps per forward pass."""
     first_steps: int = 10000
@@ -84,6 +87,13 @@ class ModelConfig:
     """Designs per step at the start of the designs curriculum."""
     designs_every: int = 1500
     """Steps per +1 design per step."""
+    val_windows: int = 200
+    """Validation windows per design (validated at the end of each fit)."""
+
+    def gnn(self) -> GNNConfig:
+        """The GNN sizes of the model."""
+        return GNNConfig(internal=self.internal, message=self.message, lstm_hidden=self.lstm_hidden,
+                         hidden=self.hidden, mlp_layers=self.mlp_layers, n_int=self.n_int)
 
 
 @dataclass(frozen=True)
@@ -122,6 +132,8 @@ class BCConfig:
     """Message width."""
     lstm_hidden: int = 50
     """Hidden width of the LSTM-style update cell."""
+    mlp_layers: int = 2
+    """Hidden layers of each MLP (input, update, output)."""
     n_int: int = 2
     """Internal propagation steps."""
     steps: int = 7000
@@ -142,6 +154,11 @@ class BCConfig:
     """Measurement noise std on joint angles [rad]."""
     noise_joint_vel: float = 5e-2
     """Measurement noise std on joint velocities [rad/s]."""
+
+    def gnn(self) -> GNNConfig:
+        """The GNN sizes of the policy."""
+        return GNNConfig(internal=self.internal, message=self.message, lstm_hidden=self.lstm_hidden,
+                         hidden=self.hidden, mlp_layers=self.mlp_layers, n_int=self.n_int)
 
 
 @dataclass(frozen=True)

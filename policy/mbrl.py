@@ -1,0 +1,246 @@
+"""The model-based RL loop of the paper, resumable stage by stage.
+
+Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
+
+1. ``collect``: smooth random rollouts of every training design;
+2. per iteration ``i`` (1..N):
+   ``model_i``   fit (i = 1) or refit the dynamics model on all data so far
+                 (refits: lr x factor, ``new_data_fraction`` of each batch
+                 from the newest TrajOpt data);
+   ``trajopt_i`` MPC with box-DDP on the model, executed in PyBullet
+                 (seeds zeros in iteration 1, then the policy on the model;
+                 starts from rest, then partly resampled earlier states);
+   ``bc_i``      behaviour cloning of the GNN policy on iteration i's data,
+                 warm-started from the previous policy;
+   ``eval_i``    the velocity-matching metric of the policy in PyBullet;
+3. ``final``: the best iteration's policy (by its mean metric on the
+   per-iteration designs) evaluated on ``eval.final_designs`` and exported
+   with its results to ``RUN/policy``.
+
+An interrupted run started again with the same config resumes at the first
+unfinished stage; per-iteration metrics go to ``metrics.csv``/``.png``,
+seconds per stage to ``timing.csv``/``.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from modules_hw.catalog import DEFAULT_CATALOG
+from modules_hw.design import Design, design_set
+from policy import eval_report
+from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
+from policy.evaluate import EvalSettings, default_workers, evaluate_designs, velocity_matching
+from policy.gnn import ModularGNN
+from policy.goals import DEFAULT_LIMITS, sample_goal_velocities
+from policy.mbrl_config import MBRLConfig, TrainConfigError, config_to_dict, load_config
+from policy.mbrl_model import fit_model
+from policy.policy_net import build_policy
+from policy.rundir import RunDir, atomic_write_text
+from policy.trajdata import TrajData, load_trajdata, save_trajdata
+
+__all__ = ["Loop", "run_from_config", "finalise", "CheckpointPolicy"]
+
+
+class CheckpointPolicy:
+    """A picklable controller factory: the policy checkpoint at ``path`` through PolicyRunner."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = str(path)
+
+    def __call__(self, design: Design) -> Any:
+        from policy.evaluate import runner_controller
+        from policy.runtime import PolicyRunner
+
+        return runner_controller(PolicyRunner.from_checkpoint(self.path, design))
+
+
+class Loop:
+    """One training run (see the module docstring)."""
+
+    def __init__(self, config: MBRLConfig, run: RunDir, progress: bool = True) -> None:
+        self.cfg = config
+        self.run = run
+        self.progress = progress
+        self.names = list(config.designs)
+
+    # -- paths ------------------------------------------------------------------
+
+    def it_dir(self, i: int) -> Path:
+        return self.run.path / f"iter{i}"
+
+    def model_path(self, i: int) -> Path:
+        return self.it_dir(i) / "model"
+
+    def policy_path(self, i: int) -> Path:
+        return self.it_dir(i) / "policy"
+
+    def traj_path(self, i: int, name: str) -> Path:
+        return self.it_dir(i) / "trajopt" / f"{name}.npz"
+
+    # -- the loop ---------------------------------------------------------------
+
+    def execute(self) -> dict[str, Any]:
+        self.run.run_stage("collect", self.collect)
+        for i in range(1, self.cfg.iterations + 1):
+            self.run.run_stage(f"model_{i}", lambda i=i: self.model(i))  # type: ignore[misc]
+            self.run.run_stage(f"trajopt_{i}", lambda i=i: self.trajopt(i))  # type: ignore[misc]
+            self.run.run_stage(f"bc_{i}", lambda i=i: self.bc(i))  # type: ignore[misc]
+            self.run.run_stage(f"eval_{i}", lambda i=i: self.evaluate(i))  # type: ignore[misc]
+        return self.run.run_stage("final", lambda: finalise(self.run.path, self.cfg, self.progress))
+
+    def collect(self) -> dict[str, Any]:
+        from sim_backend.rollouts import collect
+
+        c = self.cfg.collect
+        files = collect(self.names, c.rollouts_per_joint, self.run.path / "data" / "random",
+                        workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
+                        show_progress=self.progress)
+        n = sum(c.rollouts_per_joint * Design.from_name(d).num_joints for d in self.names)
+        return {"files": len(files), "rollouts": n, "steps": n * c.steps}
+
+    def model(self, i: int) -> dict[str, Any]:
+        earlier = [{n: load_trajdata(self.traj_path(k, n)) for n in self.names} for k in range(1, i)]
+        previous = self.model_path(i - 1) if i > 1 else None
+        return fit_model(self.cfg, self.run.path / "data" / "random", earlier, previous, self.model_path(i),
+                         seed=self.cfg.seed + i, progress=self.progress)
+
+    def trajopt(self, i: int) -> dict[str, Any]:
+        from policy.mpc import policy_seeder, run_mpc
+
+        model, _ = load_checkpoint(self.model_path(i), kind="model")
+        model.requires_grad_(False)
+        policy = load_checkpoint(self.policy_path(i - 1), kind="policy")[0] if i > 1 else None
+        rng = np.random.default_rng([self.cfg.seed, i])
+        t = self.cfg.trajopt
+        scores, costs, clock = [], [], {"seed": 0.0, "plan": 0.0, "sim": 0.0}
+        for n, design in self._bar([(n, Design.from_name(n)) for n in self.names], f"trajopt {i}"):
+            goals = sample_goal_velocities(rng, t.runs_per_design)
+            starts = self._starts(i, n, rng)
+            seeder = policy_seeder(policy, model, design, t.horizon) if policy is not None else None
+            res = run_mpc(design, goals, _planner(model, design, t.horizon), t, seeder, starts,
+                          seed=int(rng.integers(2**31)))
+            save_trajdata(res.data, self.traj_path(i, n))
+            scores += _run_scores(res.data)
+            costs += res.plan_cost
+            clock = {k: clock[k] + res.seconds[k] for k in clock}
+        return {"mpc_metric": float(np.mean(scores)), "plan_cost": float(np.mean(costs)),
+                "runs": len(scores), **{f"seconds_{k}": v for k, v in clock.items()}}
+
+    def _starts(self, i: int, name: str, rng: np.random.Generator) -> np.ndarray | None:
+        from policy.mpc import resample_starts
+
+        t = self.cfg.trajopt
+        n_re = int(round(t.resample_fraction * t.runs_per_design)) if i > 1 else 0
+        if n_re == 0:
+            return None
+        earlier = TrajData.concat([load_trajdata(self.traj_path(k, name)) for k in range(1, i)])
+        starts = np.full((t.runs_per_design, earlier.states.shape[-1]), np.nan)
+        starts[:n_re] = resample_starts(rng, earlier, n_re, t.start_joint_noise)
+        return starts
+
+    def bc(self, i: int) -> dict[str, Any]:
+        from policy.bc import bc_pairs, train_bc
+
+        data = [bc_pairs(load_trajdata(self.traj_path(i, n)), self.cfg.bc) for n in self.names]
+        torch.manual_seed(self.cfg.seed + i)
+        net: ModularGNN = (
+            load_checkpoint(self.policy_path(i - 1), kind="policy")[0].train()  # type: ignore[assignment]
+            if i > 1 else build_policy(DEFAULT_CATALOG, self.cfg.bc.gnn())
+        )
+        result = train_bc(net, data, self.cfg.bc, seed=self.cfg.seed + i, progress=self.progress)
+        manifest = make_manifest(
+            "policy", "gnn", DEFAULT_CATALOG, self.cfg.bc.gnn(), dt=DEFAULT_LIMITS.dt,
+            goal_limits={"max_speed": DEFAULT_LIMITS.max_speed, "max_yaw_rate": DEFAULT_LIMITS.max_yaw_rate},
+            designs=self.names, trained=True, iteration=i, train_config=config_to_dict(self.cfg),
+        )
+        save_checkpoint(self.policy_path(i), net, manifest)
+        return {"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,
+                "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs}
+
+    def evaluate(self, i: int) -> dict[str, Any]:
+        results = _evaluate(self.policy_path(i), design_set(self.cfg.eval.designs), self.cfg, self.progress)
+        eval_report.write_all(results, self.it_dir(i) / "eval")
+        means = eval_report.set_means(results)
+        row: dict[str, Any] = {"iteration": i}
+        for stage in (f"model_{i}", f"trajopt_{i}", f"bc_{i}"):
+            row.update({k: v for k, v in self.run.summary(stage).items() if isinstance(v, int | float)})
+        row.update({f"policy_metric_{k}": v for k, v in means.items()})
+        self.run.append_metrics(row)
+        return {f"policy_metric_{k}": v for k, v in means.items()}
+
+    def _bar(self, items: list[Any], desc: str) -> Any:
+        from tqdm import tqdm
+
+        return tqdm(items, desc=desc, unit="design", disable=not self.progress)
+
+
+def _planner(model: torch.nn.Module, design: Design, horizon: int) -> Any:
+    from policy.mpc import ddp_planner
+
+    return ddp_planner(model, design, horizon)
+
+
+def _run_scores(data: TrajData) -> list[float]:
+    """The metric of each executed MPC run against its own goal (body state = first module)."""
+    return [velocity_matching(data.states[b, :, :12], data.goals[b], data.dt) for b in range(len(data))]
+
+
+def _evaluate(policy: Path, names: list[str], cfg: MBRLConfig, progress: bool) -> list[Any]:
+    settings = EvalSettings(windows=cfg.eval.windows, seed=cfg.seed)
+    return evaluate_designs(names, CheckpointPolicy(policy), settings, default_workers(cfg.eval.workers), progress)
+
+
+def best_iteration(run: RunDir, iterations: int) -> int:
+    """The finished iteration whose policy scored best on the per-iteration designs."""
+    scores = {}
+    for i in range(1, iterations + 1):
+        if run.done(f"eval_{i}"):
+            s = run.summary(f"eval_{i}")
+            scores[i] = s.get("policy_metric_all", -np.inf)
+    if not scores:
+        raise TrainConfigError(f"{run.path}: no iteration has finished its evaluation yet; nothing to export")
+    return max(scores, key=lambda k: scores[k])
+
+
+def finalise(run_dir: Path, cfg: MBRLConfig, progress: bool = True, designs: str | None = None) -> dict[str, Any]:
+    """Evaluate the best finished iteration's policy on ``designs`` and export it to ``RUN/policy``."""
+    run = RunDir(run_dir)
+    best = best_iteration(run, cfg.iterations)
+    src = run.path / f"iter{best}" / "policy"
+    spec = designs or cfg.eval.final_designs
+    results = _evaluate(src, design_set(spec), cfg, progress)
+    eval_report.write_all(results, run.path / "final")
+    net, manifest = load_checkpoint(src, kind="policy")
+    manifest["evaluation"] = {
+        **eval_report.to_json(results), "designs_spec": spec, "windows": cfg.eval.windows,
+        "command": f"robotd eval --policy {run.path / 'policy'} --designs {spec}",
+    }
+    manifest["source_iteration"] = best
+    save_checkpoint(run.path / "policy", net, manifest)
+    return {"best_iteration": best, **{f"final_metric_{k}": v for k, v in eval_report.set_means(results).items()}}
+
+
+def run_from_config(config_path: Path, run_dir: Path) -> int:
+    """``robotd train --config FILE --run DIR``: run or resume the whole loop; returns an exit code."""
+    cfg = load_config(config_path)
+    run = RunDir(run_dir)
+    stored = run.path / "config.json"
+    current = json.dumps(config_to_dict(cfg), indent=1, sort_keys=True)
+    if stored.exists() and stored.read_text() != current:
+        raise TrainConfigError(f"{run_dir} was started with a different config ({stored}); resume with the "
+                               f"same config or start a new run directory")
+    atomic_write_text(stored, current)
+    shutil.copyfile(config_path, run.path / "config.toml")
+    torch.set_num_threads(max(1, cfg.threads))
+    run.log(f"run {run_dir} with {config_path}: {len(cfg.designs)} designs, {cfg.iterations} iterations")
+    summary = Loop(cfg, run, progress=sys.stderr.isatty() or True).execute()
+    run.log(f"finished: {json.dumps(summary, default=float)}")
+    return 0

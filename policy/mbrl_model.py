@@ -1,0 +1,122 @@
+"""The model stage of the MBRL loop: fit on random data, refit on everything so far.
+
+The first fit follows the paper's schedule (curricula on sequence length
+and designs per step). A refit continues the previous model at a lower
+learning rate with the full sequence length and all designs per step, and
+draws ``new_data_fraction`` of every design's windows from the newest
+TrajOpt data. Validation always uses the same held-out random rollouts, so
+the error is comparable across iterations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from modules_hw.catalog import DEFAULT_CATALOG
+from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
+from policy.data import Rollouts, load_rollouts
+from policy.mbrl_config import MBRLConfig
+from policy.model import DynamicsModel
+from policy.train_model import Batch, ModelTrainer, TrainConfig, build_core, make_batch
+from policy.trajdata import TrajData
+
+__all__ = ["fit_model", "as_rollouts", "merge_rollouts", "MixedTrainer"]
+
+
+def as_rollouts(data: TrajData, steps: int | None = None) -> Rollouts:
+    """TrajOpt runs as model-training rollouts, padded with invalid steps to ``steps``."""
+    n, t, _ = data.actions.shape
+    steps = steps or t
+    pad = steps - t
+    states = np.concatenate([data.states, np.repeat(data.states[:, -1:], pad, 1)], 1)
+    actions = np.concatenate([data.actions, np.zeros((n, pad, data.actions.shape[-1]))], 1)
+    valid = np.concatenate([data.valid, np.zeros((n, pad), bool)], 1)
+    torques = np.concatenate([data.torques, np.zeros((n, pad, data.torques.shape[-1]))], 1)
+    return Rollouts(data.design, states.astype(np.float32), actions.astype(np.float32), valid, data.dt,
+                    torques.astype(np.float32))
+
+
+def merge_rollouts(parts: Sequence[Rollouts]) -> Rollouts:
+    """Episodes of one design from several sources (padded to the longest)."""
+    steps = max(p.actions.shape[1] for p in parts)
+    padded = []
+    for p in parts:
+        if p.actions.shape[1] < steps:
+            torques = p.torques if p.torques is not None else np.zeros_like(p.actions)
+            p = as_rollouts(TrajData(p.design, p.states, p.actions, torques, p.valid,
+                                     np.zeros((len(p.states), 3)), p.dt), steps)
+        padded.append(p)
+    cat = lambda f: np.concatenate([getattr(p, f) for p in padded])  # noqa: E731
+    torques = np.concatenate([p.torques if p.torques is not None else np.zeros_like(p.actions) for p in padded])
+    return Rollouts(parts[0].design, cat("states"), cat("actions"), cat("valid"), parts[0].dt, torques)
+
+
+class MixedTrainer(ModelTrainer):
+    """A trainer that draws a fixed fraction of each design's windows from the newest data."""
+
+    def __init__(self, model: DynamicsModel, train: Mapping[str, Rollouts], val: Mapping[str, Rollouts],
+                 config: TrainConfig, newest: Mapping[str, Rollouts], fraction: float) -> None:
+        super().__init__(model, train, val, config)
+        self.newest = dict(newest)
+        self.fraction = fraction
+
+    def _batch(self, names: Sequence[str], horizon: int, n: int) -> Batch:
+        n_new = int(round(self.fraction * n))
+        windows = []
+        for m in names:
+            s, a = self.train_data[m].sample(self.rng, horizon, n - n_new)
+            if n_new and m in self.newest and self.newest[m].window_starts(horizon)[0].size:
+                s2, a2 = self.newest[m].sample(self.rng, horizon, n_new)
+                s, a = np.concatenate([s, s2], 1), np.concatenate([a, a2], 1)
+            windows.append((s, a))
+        return make_batch(self.model.catalog, self.train_data, names, windows)
+
+
+def _train_config(cfg: MBRLConfig, refit: bool, n_designs: int, seed: int) -> TrainConfig:
+    m = cfg.model
+    steps = m.refit_steps if refit else m.first_steps
+    return TrainConfig(
+        steps=steps, batch_per_design=m.batch_per_design, lr=m.lr * (m.refit_lr_factor if refit else 1.0),
+        weight_decay=m.weight_decay, seq_start=m.max_seq_len if refit else 1, seq_max=m.max_seq_len,
+        seq_every=m.seq_len_every, designs_start=n_designs if refit else min(m.designs_start, n_designs),
+        designs_every=m.designs_every, val_every=max(steps, 1), val_horizon=m.max_seq_len,
+        val_windows=m.val_windows, seed=seed,
+    )
+
+
+def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, TrajData]],
+              previous: Path | None, out: Path, seed: int, progress: bool = True) -> dict[str, Any]:
+    """Fit (``previous`` None) or refit the model; save it as a checkpoint at ``out``; return figures."""
+    names = list(cfg.designs)
+    random = load_rollouts(random_dir, names)
+    train, val = {}, {}
+    for n in names:
+        tr, va = random[n].split(0.1, seed=cfg.seed)
+        traj = [as_rollouts(e[n]) for e in earlier]
+        train[n] = merge_rollouts([tr, *traj]) if traj else tr
+        val[n] = va
+    refit = previous is not None
+    tcfg = _train_config(cfg, refit, len(names), seed)
+    if previous is not None:
+        model, _ = load_checkpoint(previous, kind="model")
+        assert isinstance(model, DynamicsModel)
+        newest = {n: as_rollouts(earlier[-1][n]) for n in names}
+        trainer: ModelTrainer = MixedTrainer(model, train, val, tcfg, newest, cfg.model.new_data_fraction)
+    else:
+        core = build_core("gnn", DEFAULT_CATALOG, names, cfg.model.gnn())
+        model = DynamicsModel(DEFAULT_CATALOG, core, normalise=True)
+        trainer = ModelTrainer(model, train, val, tcfg)
+        trainer.fit_normalisation()
+    model.train()
+    result = trainer.run(tcfg.steps, progress=progress)
+    manifest = make_manifest("model", "gnn", DEFAULT_CATALOG, cfg.model.gnn(), designs=names,
+                             normalisation={"enabled": True}, train=tcfg.to_json(),
+                             validation={"error": result.get("error"), "baseline": result.get("baseline")})
+    save_checkpoint(out, model, manifest)
+    return {"model_val_error": float(result.get("error", np.nan)),
+            "model_val_baseline": float(result.get("baseline", np.nan)), "model_steps": tcfg.steps,
+            "model_train_episodes": int(sum(r.num_episodes for r in train.values()))}

@@ -1,0 +1,218 @@
+"""MPC in simulation: box-DDP on the learned model, executed in PyBullet.
+
+Per design, a batch of runs (one goal each) is planned together: every
+solve optimises ``horizon`` controls for all runs at once on the model's
+mean, the first ``execute`` of them run in each run's own PyBullet world,
+then all runs replan from the states the simulator reached (``replans``
+solves, so a run is ``replans x execute`` steps). Seeds of a run's first
+solve are zeros (first iteration) or the policy rolled out on the model;
+later solves start from the previous plan shifted by ``execute`` steps.
+Recorded per step: state, executed action, applied torque (the torque
+labels of behaviour cloning) and whether the robot is still upright.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from modules_hw.design import Design
+from policy.goals import DEFAULT_LIMITS, GoalLimits, velocity_to_displacement
+from policy.mbrl_config import TrajOptConfig
+from policy.trajdata import TrajData
+
+__all__ = ["SeedFn", "PlanFn", "MPCResult", "run_mpc", "resample_starts", "shift_plan"]
+
+SeedFn = Callable[[Tensor, Tensor], Tensor]
+"""``(x0 [B, S], goal displacements [B, 3]) -> seed controls [T, B, A]``."""
+
+PlanFn = Callable[[Tensor, Tensor, Tensor, Tensor, int, Tensor], tuple[Tensor, Tensor]]
+"""``(x0 [B, S], goals [B, 3], seeds [T, B, A], u_prev [B, A], iterations, t0 [B]) -> (controls [T, B, A], cost [B])``."""
+
+
+@dataclass
+class MPCResult:
+    """The executed runs and what planning them cost."""
+
+    data: TrajData
+    """States, actions, torques, validity and goals of the executed runs."""
+    plan_cost: list[float] = field(default_factory=list)
+    """Mean planned cost of each solve."""
+    seconds: dict[str, float] = field(default_factory=dict)
+    """Wall time per phase: seed, plan, sim."""
+
+
+def shift_plan(plan: Tensor, steps: int) -> Tensor:
+    """The plan ``[T, B, A]`` advanced by ``steps``, padded by repeating its last control."""
+    tail = plan[-1:].expand(steps, -1, -1)
+    return torch.cat([plan[steps:], tail], 0)
+
+
+def resample_starts(
+    rng: np.random.Generator, earlier: TrajData, n: int, joint_noise: float
+) -> np.ndarray:
+    """``n`` start states ``[n, S]`` drawn from upright states of earlier runs, with joint-angle noise.
+
+    The body is moved back to the origin (x, y, yaw = 0, velocities rotated
+    along); limb joint angles get N(0, joint_noise) noise, clipped to limits.
+    """
+    design = earlier.design
+    ok = np.argwhere(earlier.valid)
+    pick = ok[rng.integers(len(ok), size=n)]
+    states = earlier.states[pick[:, 0], pick[:, 1] + 1].astype(float).copy()
+    offset = 0
+    for m in design.modules:
+        t = design.catalog[m.type]
+        if t.floating_base:
+            _to_origin(states[:, offset : offset + t.state_dim])
+        else:
+            angles = [j for j in t.joints if not j.continuous]
+            for k, j in enumerate(angles):
+                col = offset + k
+                states[:, col] = np.clip(states[:, col] + rng.normal(0, joint_noise, n), j.lower, j.upper)
+        offset += t.state_dim
+    return states
+
+
+def _to_origin(base: np.ndarray) -> None:
+    yaw = base[:, 5].copy()
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    for cols in ((6, 7), (9, 10)):
+        vx, vy = base[:, cols[0]].copy(), base[:, cols[1]].copy()
+        base[:, cols[0]], base[:, cols[1]] = c * vx - s * vy, s * vx + c * vy
+    base[:, [0, 1, 5]] = 0.0
+
+
+def run_mpc(
+    design: Design,
+    goal_velocities: np.ndarray,
+    plan: PlanFn,
+    cfg: TrajOptConfig,
+    seed_fn: SeedFn | None = None,
+    starts: np.ndarray | None = None,
+    seed: int = 0,
+    limits: GoalLimits = DEFAULT_LIMITS,
+) -> MPCResult:
+    """Run ``len(goal_velocities)`` MPC runs of ``design`` in PyBullet (see the module docstring)."""
+    from sim_backend.env import ModularEnv
+
+    n_runs = len(goal_velocities)
+    envs = [ModularEnv(design) for _ in range(n_runs)]
+    try:
+        return _run(design, envs, goal_velocities, plan, cfg, seed_fn, starts, seed, limits)
+    finally:
+        for env in envs:
+            env.close()
+
+
+def _run(
+    design: Design, envs: list, goal_velocities: np.ndarray, plan: PlanFn, cfg: TrajOptConfig,  # type: ignore[type-arg]
+    seed_fn: SeedFn | None, starts: np.ndarray | None, seed: int, limits: GoalLimits,
+) -> MPCResult:
+    n_runs, n_act = len(envs), design.num_joints
+    steps = cfg.replans * cfg.execute
+    slices = envs[0].state_slices
+    for b, env in enumerate(envs):
+        env.reset(seed=seed + b)
+        if starts is not None and np.isfinite(starts[b]).all():  # NaN rows start from rest
+            env.set_state([starts[b, s] for s in slices])
+    states = np.zeros((n_runs, steps + 1, envs[0].state_dim))
+    actions = np.zeros((n_runs, steps, n_act))
+    torques = np.zeros((n_runs, steps, n_act))
+    valid = np.zeros((n_runs, steps), bool)
+    states[:, 0] = [env.flat_state() for env in envs]
+    goals = torch.as_tensor(velocity_to_displacement(goal_velocities, limits), dtype=torch.float32)
+    alive = np.ones(n_runs, bool)
+    result = MPCResult(TrajData(design, states, actions, torques, valid, np.asarray(goal_velocities, float), limits.dt))
+    clock = {"seed": 0.0, "plan": 0.0, "sim": 0.0}
+    u_prev = torch.zeros(n_runs, n_act)
+    controls: Tensor | None = None
+    for r in range(cfg.replans):
+        t0 = r * cfg.execute
+        x0 = torch.as_tensor(states[:, t0], dtype=torch.float32)
+        tic = time.perf_counter()
+        if controls is not None:
+            seeds = shift_plan(controls, cfg.execute)
+        elif seed_fn is not None:
+            seeds = seed_fn(x0, goals).clamp(-1, 1)
+        else:
+            seeds = torch.zeros(cfg.horizon, n_runs, n_act)
+        clock["seed"] += time.perf_counter() - tic
+        tic = time.perf_counter()
+        iters = cfg.iters_first if r == 0 else cfg.iters_after
+        controls, cost = plan(x0, goals, seeds, u_prev, iters, torch.full((n_runs,), t0 * limits.dt))
+        clock["plan"] += time.perf_counter() - tic
+        result.plan_cost.append(float(cost.mean()))
+        tic = time.perf_counter()
+        u = controls.detach().clamp(-1, 1).double().numpy()
+        for k in range(cfg.execute):
+            _step_all(envs, u[k], t0 + k, states, actions, torques, valid, alive)
+        clock["sim"] += time.perf_counter() - tic
+        u_prev = controls[cfg.execute - 1].detach()
+    result.seconds = clock
+    return result
+
+
+def _step_all(envs: list, u: np.ndarray, t: int, states: np.ndarray, actions: np.ndarray,  # type: ignore[type-arg]
+              torques: np.ndarray, valid: np.ndarray, alive: np.ndarray) -> None:
+    for b, env in enumerate(envs):
+        actions[b, t] = u[b]
+        if not alive[b]:
+            states[b, t + 1] = states[b, t]
+            continue
+        res = env.step(u[b])
+        states[b, t + 1] = env.flat_state()
+        torques[b, t] = res.info["torque"]
+        alive[b] = not res.terminated
+        valid[b, t] = alive[b]
+
+
+def ddp_planner(model: torch.nn.Module, design: Design, horizon: int = 20, dt: float = 1.0 / 12.0) -> PlanFn:
+    """Box-DDP on the model's mean with the paper's cost, as a :data:`PlanFn` for ``design``."""
+    from policy.cost import CostConfig, paper_cost
+    from policy.ddp import DDPConfig, solve
+    from policy.linearize import ModelDynamics, PreviousControl, design_angle_mask
+
+    dyn = ModelDynamics(model, design)  # type: ignore[arg-type]
+    aug = PreviousControl(dyn, dyn.state_dim)
+    mask = design_angle_mask(design, design.num_joints)
+    cost_cfg = CostConfig(dt=dt)
+
+    def plan(x0: Tensor, goals: Tensor, seeds: Tensor, u_prev: Tensor, iterations: int, t0: Tensor
+             ) -> tuple[Tensor, Tensor]:
+        cost = paper_cost(design, x0, goals, horizon, cost_cfg, t0)
+        z0 = torch.cat([x0, u_prev.to(x0.dtype)], -1)
+        res = solve(aug, cost, z0, seeds.to(x0.dtype), DDPConfig(iterations=iterations),  # type: ignore[arg-type]
+                    linearizer=aug.jacobians, angle_mask=mask)
+        return res.u, res.cost
+
+    return plan
+
+
+def policy_seeder(policy: torch.nn.Module, model: torch.nn.Module, design: Design, horizon: int) -> SeedFn:
+    """Seeds from the policy rolled out on the model's mean (with the policy's one-step latency)."""
+    from policy.linearize import ModelDynamics
+    from policy.policy_net import PolicyLayout, policy_forward
+
+    dyn = ModelDynamics(model, design)  # type: ignore[arg-type]
+    layout = PolicyLayout.of(design)
+    u_cols = torch.from_numpy(layout.u_cols)
+
+    def seed(x0: Tensor, goals: Tensor) -> Tensor:
+        g = goals.double().numpy()
+        x, observed, out = x0, x0, []
+        with torch.no_grad():
+            for _ in range(horizon):
+                inp = torch.as_tensor(layout.inputs(observed.double().numpy(), g), dtype=torch.float32)
+                mean, _ = policy_forward(policy, [design], [inp])[0]  # type: ignore[arg-type]
+                u = mean[:, u_cols].clamp(-1.0, 1.0)
+                out.append(u)
+                observed, x = x, dyn(x, u)
+        return torch.stack(out)
+
+    return seed
