@@ -93,23 +93,26 @@ def run_backend(design: Design, rate_hz: float, seconds: float, cfg: EmulatorCon
         backend = CanBackend(interface="virtual", allow_uncalibrated=True, feedback_timeout_s=0.2)
         backend.configure(design, robot.transports)
         backend.activate()
-        work, loads, misses = [], [], 0
-        period, nxt, end = 1.0 / rate_hz, time.perf_counter(), time.perf_counter() + seconds
+        backend.read()  # starts the bit count
+        work, bits, misses = [], 0.0, 0
+        start = time.perf_counter()
+        period, nxt, end = 1.0 / rate_hz, start, start + seconds
         while time.perf_counter() < end:
             t = time.perf_counter()
             backend.write(JointCommand(np.full(n, 0.1), np.zeros(n)))
             fb = backend.read()
             work.append(time.perf_counter() - t)
-            loads.append(fb.info["can_bus_load"])
+            bits += fb.info["can_bits_per_tick"]
             nxt += period
             if time.perf_counter() > nxt:
                 misses += 1
                 nxt = time.perf_counter()
             threading.Event().wait(max(0.0, nxt - time.perf_counter()))
+        load = bits / ((time.perf_counter() - start) * BITRATE)  # all bits over all the time
         backend.close()
     w = np.array(work[2:]) * 1e3
     return {"p50_ms": float(np.percentile(w, 50)), "p99_ms": float(np.percentile(w, 99)),
-            "load": float(np.mean(loads[2:])), "ticks": float(len(w)), "misses": float(misses)}
+            "load": load, "ticks": float(len(w)), "misses": float(misses)}
 
 
 def plot(path: str, joints: int, cfg: EmulatorConfig) -> None:
