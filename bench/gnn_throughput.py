@@ -12,6 +12,10 @@ Figures (same run, same weights, same thread count):
 - at batch 500, the matmul FLOP/s the vectorised step achieves as a
   fraction of this machine's dense matmul rate, measured in the same run.
 
+All timings of one figure are taken in alternation (vectorised, loop,
+matmul reference, repeat) and the medians reported, so that load from
+other processes on a shared machine hits each alike.
+
 Usage: .venv/bin/python bench/gnn_throughput.py [--threads N] [--repeats N]
 Last line: ``speedup_b32: value``.
 """
@@ -36,16 +40,17 @@ from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy
 from policy.runtime import PolicyRunner
 
 
-def timed(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
-    """Median wall time [s] of ``fn``."""
-    for _ in range(warmup):
+def paired(fns: list[Callable[[], object]], repeats: int) -> list[float]:
+    """Median wall time [s] of each function, timed in alternation so load changes hit all alike."""
+    for fn in fns:
         fn()
-    times = []
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+        for fn, ts in zip(fns, times, strict=True):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+    return [statistics.median(ts) for ts in times]
 
 
 def nll(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -69,11 +74,14 @@ def step_flops(gnn: ModularGNN, graph: GraphBatch) -> int:
     return 3 * fwd
 
 
-def matmul_rate(threads: int, repeats: int) -> float:
-    """Dense float32 matmul FLOP/s (2048^3), the machine's reference rate."""
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    t = timed(lambda: a @ b, repeats, warmup=2)
-    return 2 * 2048**3 / t
+MATMUL_N = 2048
+_A, _B = torch.randn(MATMUL_N, MATMUL_N), torch.randn(MATMUL_N, MATMUL_N)
+
+
+def matmul(reps: int = 4) -> None:
+    """Dense float32 matmuls (2048^3), the machine's reference rate."""
+    for _ in range(reps):
+        _A @ _B
 
 
 class Workload:
@@ -134,28 +142,31 @@ def inference(threads: int, repeats: int) -> tuple[float, float]:
             outs = loop_forward(net, design, per_module)
             [m.numpy().copy() for m, _ in outs]
 
-    n = max(repeats * 100, 200)
-    return timed(lambda: runner.act(inputs), n, warmup=50), timed(loop, n, warmup=50)
+    for _ in range(50):
+        runner.act(inputs)
+        loop()
+    tr, tl = paired([lambda: runner.act(inputs), loop], max(repeats * 200, 400))
+    return tr, tl
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per training figure")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     gnn = ModularGNN(CAT, model_in_dims(CAT), model_out_dims(CAT), GNNConfig())
     print(f"threads {args.threads}; model GNN {gnn.num_parameters():,} parameters (hidden 350)")
-    rate = matmul_rate(args.threads, 5)
-    print(f"dense matmul (2048^3 float32): {rate / 1e9:.1f} GFLOP/s")
     speedups = {}
     for batch in (500, 32):
         work = Workload(gnn, batch)
         diff = check_same(work)
         samples = batch * len(work.designs)
-        tv = timed(work.vectorised, args.repeats)
-        tl = timed(work.loop, args.repeats)
+        repeats = args.repeats if batch == 500 else 4 * args.repeats
+        tv, tl, tm = paired([work.vectorised, work.loop, matmul], repeats)
+        rate = 4 * 2 * MATMUL_N**3 / tm
+        print(f"dense matmul ({MATMUL_N}^3 float32, timed between the runs): {rate / 1e9:.1f} GFLOP/s")
         speedups[batch] = tl / tv
         print(f"batch {batch} x 12 designs: vectorised {tv * 1e3:.1f} ms/step = {samples / tv:,.0f} samples/s; "
               f"loop {tl * 1e3:.1f} ms/step = {samples / tl:,.0f} samples/s; speedup {tl / tv:.2f}x "

@@ -86,6 +86,21 @@ def run(data_dir: Path, designs: list[str], small: int, steps: int, out: Path) -
     return rows
 
 
+def normalisation_ablation(data_dir: Path, design: str, n: int, steps: int) -> list[dict[str, Any]]:
+    """The GNN on one design with and without input/output normalisation."""
+    data = load_rollouts(data_dir, [design])
+    tr, val = data[design].split(0.1, seed=0)
+    tc = TrainConfig(steps=steps, batch_per_design=100, lr=2e-3, seq_max=8, seq_every=max(steps // 10, 1),
+                     val_every=steps, val_horizon=8, val_windows=300)
+    rows = []
+    for normalise in (True, False):
+        res = train_one("gnn", GNN_SIZE, {design: tr.select(slice(0, n))}, {design: val},
+                        replace(tc, normalise=normalise))
+        rows.append(_row(design, f"gnn normalise={normalise}", "large", n, res, design))
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 def _row(name: str, arch: str, size: str, n: int, res: dict[str, Any], design: str) -> dict[str, Any]:
     d = res["designs"][design]
     return {"design": name, "model": arch, "data": size, "rollouts": n, "parameters": res["parameters"],
@@ -138,8 +153,12 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=600, help="optimiser steps per run")
     p.add_argument("--out", type=Path, default=Path("docs"))
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--ablation", metavar="DESIGN", help="only compare the GNN with and without normalisation")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
+    if a.ablation:
+        print(table(normalisation_ablation(a.data, a.ablation, 10 * a.small, a.steps)))
+        return
     rows = run(a.data, a.designs.split(","), a.small, a.steps, a.out)
     print(table(rows))
 
