@@ -18,6 +18,12 @@ Scales: attitude spans +-3.2767 rad (all of +-pi) in steps of 0.1 mrad;
 rate spans +-32.767 rad/s in steps of 1 mrad/s. Values outside the span
 saturate when encoding. Both frames are sent every 10 ms; the sequence
 number (mod 256) is the same in the two frames of one sample.
+
+On node 63 the ids are 0x7FE and 0x7FF. The original CAN 2.0A text
+reserved ids 0x7F0-0x7FF; controllers of the last two decades (and
+Linux socketcan) accept them, but a bus with an old controller should
+announce another ``imu_node_id`` (any id no axis uses; the lowest
+priority ids suit the IMU, which is less urgent than the axes' frames).
 """
 
 from __future__ import annotations
