@@ -23,7 +23,7 @@ import math
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +34,7 @@ import numpy as np
 
 from calib.record import ImuCalibration, JointCalibration, ModuleCalibration
 from calib.store import CalibrationStore
-from modules_hw.backend import JointCommand
+from modules_hw.backend import BackendFault, JointCommand
 from modules_hw.design import Design
 from modules_hw.imu_can import DEFAULT_IMU_NODE_ID
 from modules_hw.odrive_emulator import AxisMechanics, EmulatorConfig, OdriveEmulator, Plant
@@ -75,11 +75,13 @@ class HilConfig:
 class BulletPlant:
     """A :class:`Plant` on ``sim_backend.env.ModularEnv`` stepping one physics step at a time."""
 
-    def __init__(self, design: Design, physics_dt: float = 1.0 / 240.0, seed: int = 0) -> None:
+    def __init__(self, design: Design, physics_dt: float = 1.0 / 240.0, seed: int = 0,
+                 pose: tuple[float, float, float] | None = None) -> None:
+        """``pose``: (x, y, yaw) to drop the robot at (default the origin)."""
         from sim_backend.env import ModularEnv, SimConfig
 
         self.env = ModularEnv(design, config=SimConfig(physics_dt=physics_dt, substeps=1))
-        self.env.reset(seed=seed)
+        self.env.reset(seed=seed, options={"pose": pose} if pose is not None else None)
         self._dt = physics_dt
 
     @property
@@ -159,23 +161,99 @@ def write_factory_calibration(design: Design, mechanics: list[AxisMechanics], di
     return paths
 
 
-@dataclass
 class EmulatedRobot:
-    """What :func:`emulated_can_robot` yields."""
+    """Emulated ODrive axes + IMU of a design on one bus, the physics advancing in a thread.
 
-    transports: dict[str, dict[str, Any]]
-    """Per module uid, the transport dict its descriptor announces."""
-    emulator: OdriveEmulator
-    plant: Plant
-    mechanics: list[AxisMechanics]
-    calibration_dir: Path | None = None
-    error: BaseException | None = None
-    """Set when the physics thread died (the axes then fall silent: stale feedback)."""
+    :meth:`set_design` rebuilds the physics for a design whose modules are a
+    subset of the original one (modules unplugged, or plugged back): the
+    remaining axes keep their node ids and mechanics, the robot lands where
+    it stood, and the axes of removed modules leave the bus.
+    """
+
+    def __init__(self, design: Design, channel: str, *, plant: Plant | None = None,
+                 config: HilConfig = HilConfig(), calibration_dir: str | Path | None = None) -> None:
+        self.full_design, self.channel, self.config = design, channel, config
+        self.mechanics = hardware_mechanics(design, config)
+        """Per joint of the full design: the emulated hardware's truth."""
+        self.full_transports = sequential_transports(design, channel, config.first_node_id, config.imu_node_id)
+        nodes = [n for m in design.modules for n in self._nodes_of(m.uid)]
+        self._mechanics_of = dict(zip(nodes, self.mechanics, strict=True))
+        self.calibration_dir = Path(calibration_dir) if calibration_dir is not None else None
+        if self.calibration_dir is not None:
+            write_factory_calibration(design, self.mechanics, self.calibration_dir, config.emulator.gyro_bias)
+        self.error: BaseException | None = None
+        """Set when the physics thread died (the axes then fall silent: stale feedback)."""
+        self._own_plant = plant is None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.bus = can.Bus(interface=config.interface, channel=channel)
+        self._install(design, plant)
+
+    def _nodes_of(self, uid: str) -> list[int]:
+        return list(self.full_transports.get(uid, {}).get("can", {}).get("node_ids", []))
+
+    def _install(self, design: Design, plant: Plant | None, pose: tuple[float, float, float] | None = None) -> None:
+        cfg = self.config
+        self.design = design
+        self.plant: Plant = BulletPlant(design, cfg.physics_dt, cfg.seed, pose) if plant is None else plant
+        axes = [(n, self._mechanics_of[n]) for m in design.modules for n in self._nodes_of(m.uid)]
+        self.emulator = OdriveEmulator(self.bus, self.plant, axes, cfg.imu_node_id, cfg.emulator)
+
+    @property
+    def transports(self) -> dict[str, dict[str, Any]]:
+        """Per module uid of the present design, the transport dict its descriptor announces."""
+        return {m.uid: self.full_transports[m.uid] for m in self.design.modules if m.uid in self.full_transports}
 
     @property
     def ground_truth(self) -> Callable[[], np.ndarray] | None:
         """The physics' true body state (for scoring a run), where the plant has one."""
-        return self.plant.base_state if isinstance(self.plant, BulletPlant) else None
+        return self._base_state if isinstance(self.plant, BulletPlant) else None
+
+    def _base_state(self) -> np.ndarray:
+        assert isinstance(self.plant, BulletPlant)
+        return self.plant.base_state()
+
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="can-hil", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self.emulator.run(self._stop, self.config.physics_dt, realtime=self.config.realtime)
+        except Exception as exc:  # reported through .error; the daemon sees the silence as stale feedback
+            log.error("emulated CAN robot stopped: %s", exc)
+            self.error = exc
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def set_design(self, design: Design) -> None:
+        """Rebuild the physics for ``design`` (a subset of the original modules), keeping the pose."""
+        if design == self.design:
+            return
+        known = set(self.full_design.modules)
+        extra = [m.uid for m in design.modules if m not in known]
+        if extra or not self._own_plant:
+            why = f"modules {extra} are not part of it" if extra else "its plant was given from outside"
+            raise ValueError(f"the emulated robot {self.full_design.label()} cannot become {design.label()}: {why}")
+        assert isinstance(self.plant, BulletPlant)
+        base = self.plant.base_state()
+        running = self._thread is not None
+        self.stop()
+        self.plant.close()
+        self._install(design, None, (float(base[0]), float(base[1]), float(base[5])))
+        if running:
+            self.start()
+
+    def close(self) -> None:
+        self.stop()
+        self.bus.shutdown()
+        if self._own_plant and isinstance(self.plant, BulletPlant):
+            self.plant.close()
 
 
 @contextmanager
@@ -188,38 +266,12 @@ def emulated_can_robot(
     calibration_dir: str | Path | None = None,
 ) -> Iterator[EmulatedRobot]:
     """Emulated axes + IMU of ``design`` on bus ``channel``, physics running in a thread."""
-    mechanics = hardware_mechanics(design, config)
-    transports = sequential_transports(design, channel, config.first_node_id, config.imu_node_id)
-    own_plant = plant is None
-    the_plant: Plant = BulletPlant(design, config.physics_dt, config.seed) if plant is None else plant
-    bus = can.Bus(interface=config.interface, channel=channel)
-    nodes = list(range(config.first_node_id, config.first_node_id + design.num_joints))
-    emulator = OdriveEmulator(bus, the_plant, list(zip(nodes, mechanics, strict=True)),
-                              config.imu_node_id, config.emulator)
-    robot = EmulatedRobot(transports, emulator, the_plant, mechanics)
-    if calibration_dir is not None:
-        write_factory_calibration(design, mechanics, calibration_dir, config.emulator.gyro_bias)
-        robot.calibration_dir = Path(calibration_dir)
-    stop = threading.Event()
-    thread = threading.Thread(target=_run, args=(robot, stop, config), name="can-hil", daemon=True)
-    thread.start()
+    robot = EmulatedRobot(design, channel, plant=plant, config=config, calibration_dir=calibration_dir)
+    robot.start()
     try:
         yield robot
     finally:
-        stop.set()
-        thread.join(timeout=5.0)
-        bus.shutdown()
-        if own_plant and isinstance(the_plant, BulletPlant):
-            the_plant.close()
-
-
-def _run(robot: EmulatedRobot, stop: threading.Event, config: HilConfig) -> None:
-    try:
-        robot.emulator.run(stop, config.physics_dt, realtime=config.realtime)
-    except Exception as exc:  # reported through robot.error; the daemon sees the silence as stale feedback
-        log.error("emulated CAN robot stopped: %s", exc)
-        robot.error = exc
-
+        robot.close()
 
 
 class HilCanBackend(CanBackend):
@@ -246,6 +298,20 @@ class HilCanBackend(CanBackend):
     def activate(self) -> None:
         super().activate()
         self._deadline = time.monotonic()
+
+    def configure(self, design: Design, transports: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+        """Rebuild the emulated physics for ``design`` (modules unplugged or plugged back), then configure.
+
+        The bundle's own wiring is the truth: announced transports that differ are logged and not used.
+        """
+        try:
+            self.robot.set_design(design)
+        except ValueError as exc:
+            raise BackendFault(str(exc)) from exc
+        own = self.robot.transports
+        if transports is not None and {k: dict(v) for k, v in transports.items()} != own:
+            log.warning("announced transports differ from the emulated robot's wiring; using the wiring")
+        super().configure(design, own)
 
     def write(self, command: JointCommand) -> JointCommand:
         sent = super().write(command)

@@ -62,3 +62,34 @@ def test_announced_design_matches_the_agents_node_ids() -> None:
     announced = announced_design(design, "r1")
     agents = {d.uid: dict(d.transport) for d in descriptors_for(design, "r1")}
     assert sequential_transports(announced, "can0") == agents
+
+
+def test_unplugged_module_leaves_the_physics_and_the_bus() -> None:
+    from robotd.can_hil import HilCanBackend
+
+    full = Design.from_name("llllll")
+    smaller = Design.from_modules([m for m in full.modules if m.uid != "p2"])
+    backend = HilCanBackend(full, channel=f"hil-{uuid.uuid4().hex[:8]}", pace_dt=TICK)
+    try:
+        backend.configure(full, None)
+        before = backend.read().base_state
+        p6_nodes = backend.robot.transports["p6"]["can"]["node_ids"]
+        backend.configure(smaller, None)
+        landed = backend.read().base_state
+        assert before is not None and landed is not None
+        assert landed[:2] == pytest.approx(before[:2], abs=0.02)  # dropped where it stood
+        assert backend.robot.plant.num_joints == smaller.num_joints
+        assert backend.robot.transports["p6"]["can"]["node_ids"] == p6_nodes  # ids belong to the modules
+        assert [a.node_id for a in backend.robot.emulator.axes] == [n for addr in backend.robot.transports.values()
+                                                                   for n in addr["can"].get("node_ids", [])]
+        backend.activate()
+        cmd = np.zeros(smaller.num_joints)
+        cmd[-3] = 0.5  # p6 base
+        for _ in range(4):
+            backend.write(JointCommand(cmd, np.zeros(smaller.num_joints)))
+        fb = backend.read()
+        assert fb.velocity[-3] == pytest.approx(0.5, abs=0.1)
+        with pytest.raises(Exception, match="not part of it"):
+            backend.configure(Design.from_name("wwnnww"), None)
+    finally:
+        backend.close()
