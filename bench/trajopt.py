@@ -80,12 +80,33 @@ def start_states(design: Design, batch: int, rng: np.random.Generator) -> Tensor
     return torch.tensor(np.concatenate(parts, 1), dtype=torch.float32)
 
 
+def _autograd_loop(f: ModelDynamics, x: Tensor, u: Tensor) -> None:
+    """One backward pass per output row, the way mpc.pytorch's AUTO_DIFF linearises (per time step)."""
+    xs, us = x.clone().requires_grad_(True), u.clone().requires_grad_(True)
+    y = f(xs, us)
+    for j in range(y.shape[1]):
+        torch.autograd.grad(y[:, j].sum(), [xs, us], retain_graph=True)
+
+
 def time_linearisation(f: ModelDynamics, x: Tensor, u: Tensor) -> None:
-    print(f"linearisation at {x.shape[0]} points (n = {x.shape[1]}, m = {u.shape[1]}):")
-    for mode, chunk in (("rev", None), ("rev", 4), ("fwd", 4)):
+    """Milliseconds per linearisation point of each way to get the Jacobians."""
+    print(f"linearisation of {x.shape[0]} points (n = {x.shape[1]}, m = {u.shape[1]}), ms per point:")
+    ways = {
+        "rev (vjp, vmap over 48 rows), chunk 8": lambda: jacobians(f, x, u, "rev", 8),
+        "rev, all rows at once": lambda: jacobians(f, x, u, "rev", None),
+        "fwd (jvp, vmap over n+m columns), chunk 8": lambda: jacobians(f, x, u, "fwd", 8),
+        "rev, bfloat16 matrix products": lambda: jacobians(f, x, u, "rev", 8, low_precision=True),
+        "central finite differences, one batched call": lambda: jacobians(f, x, u, "fd"),
+        "autograd loop over rows (mpc.pytorch's way)": lambda: _autograd_loop(f, x, u),
+    }
+    with torch.no_grad():
         t0 = time.perf_counter()
-        jacobians(f, x, u, mode, chunk)  # type: ignore[arg-type]
-        print(f"  {mode:3s} chunk {chunk!s:4s}: {time.perf_counter() - t0:7.2f} s")
+        f(x, u)
+        print(f"  {'one forward pass (for scale)':48s} {1e3 * (time.perf_counter() - t0) / x.shape[0]:8.3f}")
+    for name, run in ways.items():
+        t0 = time.perf_counter()
+        run()
+        print(f"  {name:48s} {1e3 * (time.perf_counter() - t0) / x.shape[0]:8.3f}")
 
 
 class _Dx(nn.Module):
@@ -137,6 +158,7 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="linearise with bfloat16 matrix products")
     ap.add_argument("--mode", default="rev", choices=["rev", "fwd", "fd"])
     ap.add_argument("--skip-mpc", action="store_true")
+    ap.add_argument("--linearisation", action="store_true", help="also time the ways to linearise")
     ap.add_argument("--relinearize-tol", type=float, default=DDPConfig().relinearize_tol)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -151,9 +173,14 @@ def main() -> None:
     print(f"{design.label()}: n = {f.state_dim}, m = {f.action_dim}, B = {args.batch}, T = {args.horizon}, "
           f"{args.iterations} iterations, model hidden {args.hidden} "
           f"({sum(p.numel() for p in model.parameters())} parameters), threads {args.threads}")
+    if args.linearisation:
+        few = min(8, args.batch)
+        z = rollout(f, x0[:few], torch.zeros(args.horizon, few, f.action_dim))[:-1].reshape(-1, f.state_dim)
+        time_linearisation(f, z, 0.5 * torch.ones(z.shape[0], f.action_dim))
     cfg = PlanConfig(horizon=args.horizon, ddp=DDPConfig(iterations=args.iterations, relinearize_tol=args.relinearize_tol), linearize=args.mode,
                      chunk=args.chunk, low_precision=args.bf16)
-    ours = plan(model, design, x0, goals, config=cfg)  # warm-up excluded below
+    warm = PlanConfig(horizon=args.horizon, ddp=DDPConfig(iterations=1))
+    plan(model, design, x0[:2], goals[:2], config=warm)  # first-call set-up, not timed
     t0 = time.perf_counter()
     ours = plan(model, design, x0, goals, config=cfg)
     t_ours = time.perf_counter() - t0

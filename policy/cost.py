@@ -34,7 +34,7 @@ Rows of :func:`paper_cost` (PAPER_FACTS.md, "Cost weights"):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import torch
@@ -139,6 +139,10 @@ class ResidualCost:
         hess = 2.0 * torch.einsum("ri,tr,rj->tij", s, w, s)[:, None]  # [T, 1, n+m, n+m]
         n = self.n
         return CostQuadratic(grad[..., :n], grad[..., n:], hess[..., :n, :n], hess[..., n:, n:], hess[..., n:, :n])
+
+    def select(self, index: Tensor) -> ResidualCost:
+        """The cost of trajectories ``index`` only."""
+        return replace(self, ref=self.ref[:, index])
 
     def quad_cost(self) -> tuple[Tensor, Tensor]:
         """mpc.pytorch's ``QuadCost(C [T, B, d, d], c [T, B, d])``: ``1/2 tau'C tau + c'tau`` (no wrapping)."""

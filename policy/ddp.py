@@ -91,6 +91,10 @@ class Cost(Protocol):
         """Derivatives at states ``[T, B, n]`` and controls ``[T, B, m]``."""
         ...
 
+    def select(self, index: Tensor) -> Cost:
+        """The cost of the trajectories ``index`` only (in that order)."""
+        ...
+
 
 @dataclass(frozen=True)
 class DDPConfig:
@@ -113,12 +117,11 @@ class DDPConfig:
     reg_factor: float = 2.0
     """Tassa's delta_0 of the quadratic regularisation schedule."""
     relinearize_tol: float = 1e-4
-    """A trajectory whose last step lowered its cost by less than this fraction keeps its Jacobians.
+    """Convergence test per trajectory: once an accepted step lowers its cost by less than this
+    fraction, the trajectory is left as it is (no more linearisation, backward or forward passes).
 
-    A rejected step leaves the trajectory unchanged, so its Jacobians are
-    still exact; after a tiny step they are nearly so. Steps are accepted
-    on the exactly evaluated cost either way. 0: relinearise every changed
-    trajectory.
+    A rejected step leaves a trajectory unchanged, so it is retried (larger
+    regularisation) with the same, still exact, Jacobians. 0: never stop early.
     """
     backward_retries: int = 8
     """Backward passes tried with growing mu before giving up on a trajectory this iteration."""
@@ -363,6 +366,37 @@ def _as_dtype(q: CostQuadratic, dtype: torch.dtype) -> CostQuadratic:
     return CostQuadratic(*(t.to(dtype) for t in (q.lx, q.lu, q.lxx, q.luu, q.lux)))
 
 
+@dataclass
+class _State:
+    """The solver's per-trajectory state (full batch)."""
+
+    x: Tensor
+    u: Tensor
+    j: Tensor
+    mu: Tensor
+    delta: Tensor
+    k: Tensor
+    gain: Tensor
+    a: Tensor
+    b: Tensor
+    fresh: Tensor
+    """Needs new Jacobians (its last step changed it by more than the tolerance)."""
+    done: Tensor
+    """Converged: its last accepted step improved it by less than the tolerance; left alone."""
+
+
+@dataclass(frozen=True)
+class _Setup:
+    f: Dynamics
+    cost: Cost
+    lin: Linearizer
+    cfg: DDPConfig
+    lower: Tensor
+    upper: Tensor
+    alphas: Tensor
+    angle_mask: Tensor | None
+
+
 def solve(
     f: Dynamics,
     cost: Cost,
@@ -378,53 +412,66 @@ def solve(
     ``angle_mask`` ``[n]`` marks state entries whose differences are wrapped to +-pi.
     """
     _checked(x0, u_init)
-    lin = linearizer or (lambda x, u: jacobians(f, x, u))
-    cfg, clock = config, {"linearize": 0.0, "cost": 0.0, "backward": 0.0, "forward": 0.0,
-                                         "linearized_points": 0.0}
+    cfg = config
     lower, upper = _bounds(cfg.lower, u_init[0]), _bounds(cfg.upper, u_init[0])
-    low_d, up_d = lower.to(cfg.dtype), upper.to(cfg.dtype)
-    alphas = torch.tensor(cfg.alphas, dtype=x0.dtype, device=x0.device)
-    batch, idx = x0.shape[0], torch.arange(x0.shape[0], device=x0.device)
+    setup = _Setup(f, cost, linearizer or (lambda x, u: jacobians(f, x, u)), cfg, lower, upper,
+                   torch.tensor(cfg.alphas, dtype=x0.dtype, device=x0.device), angle_mask)
+    clock = dict.fromkeys(("linearize", "cost", "backward", "forward", "linearized_points"), 0.0)
     with torch.no_grad():
         u = torch.minimum(torch.maximum(u_init, lower), upper)
         x = rollout(f, x0, u)
         j = cost.value(x, u)
-    history, accepted = [j], []
-    fresh = torch.ones(batch, dtype=torch.bool, device=x0.device)
-    a = b = torch.empty(0)
-    mu = torch.full((batch,), cfg.reg_init, dtype=cfg.dtype, device=x0.device)
-    delta = torch.ones_like(mu)
-    k_prev = torch.zeros_like(u, dtype=cfg.dtype)
-    gains = _Gains(k_prev, torch.zeros(*u.shape, x.shape[-1], dtype=cfg.dtype), torch.ones_like(mu, dtype=torch.bool))
+    batch, n, dev = x0.shape[0], x0.shape[1], x0.device
+    mu = torch.full((batch,), cfg.reg_init, dtype=cfg.dtype, device=dev)
+    flags = torch.ones(batch, dtype=torch.bool, device=dev)
+    st = _State(x, u, j, mu, torch.ones_like(mu), torch.zeros_like(u, dtype=cfg.dtype),
+                torch.zeros(*u.shape, n, dtype=cfg.dtype, device=dev), torch.empty(0), torch.empty(0),
+                flags, ~flags)
+    history, accepted = [j.clone()], []
     for _ in range(cfg.iterations):
-        t0 = time.perf_counter()
-        clock["linearized_points"] += float(fresh.sum()) * (u.shape[0] - 1)
-        a, b = _relinearize(lin, x, u, cfg.dtype, fresh, a, b)
-        t1 = time.perf_counter()
-        with torch.no_grad():
-            q = _as_dtype(cost.quadratic(x, u), cfg.dtype)
-            t2 = time.perf_counter()
-            gains, mu, delta = _backward_with_retries(a, b, q, u, k_prev, mu, delta, low_d, up_d, cfg)
-            t3 = time.perf_counter()
-            xs, us = _forward(f, x, u, gains, alphas, lower, upper, angle_mask)
-            js = torch.nan_to_num(cost.value(xs, us), nan=math.inf)
-            best = torch.argmin(js, dim=0)
-            j_best = js[best, idx]
-            take = (j_best < j) & gains.ok
-            fresh = take & (j - j_best > cfg.relinearize_tol * j.abs())
-            x = torch.where(take[None, :, None], xs[best, :, idx].transpose(0, 1), x)
-            u = torch.where(take[None, :, None], us[best, :, idx].transpose(0, 1), u)
-            j = torch.where(take, j_best, j)
-            mu, delta = _update_reg(mu, delta, ~take, cfg)
-            k_prev = gains.k
-        clock["linearize"] += t1 - t0
-        clock["cost"] += t2 - t1
-        clock["backward"] += t3 - t2
-        clock["forward"] += time.perf_counter() - t3
-        history.append(j)
-        accepted.append(take)
+        accepted.append(_iterate(setup, st, clock))
+        history.append(st.j.clone())
     acc = torch.stack(accepted) if accepted else torch.zeros(0, batch, dtype=torch.bool)
-    return DDPResult(x, u, j, torch.stack(history), acc, gains.k, gains.K, mu, clock)
+    return DDPResult(st.x, st.u, st.j, torch.stack(history), acc, st.k, st.gain, st.mu, clock)
+
+
+def _iterate(s: _Setup, st: _State, clock: dict[str, float]) -> Tensor:
+    """One DDP iteration on the trajectories that have not converged; returns which took a step."""
+    cfg, steps = s.cfg, st.u.shape[0]
+    take = torch.zeros_like(st.done)
+    idx = (~st.done).nonzero()[:, 0]
+    if idx.numel() == 0:
+        return take
+    t0 = time.perf_counter()
+    clock["linearized_points"] += float(st.fresh.sum()) * (steps - 1)
+    st.a, st.b = _relinearize(s.lin, st.x, st.u, cfg.dtype, st.fresh, st.a, st.b)
+    t1 = time.perf_counter()
+    sub = s.cost if idx.numel() == st.done.numel() else s.cost.select(idx)
+    x, u, j = st.x[:, idx], st.u[:, idx], st.j[idx]
+    with torch.no_grad():
+        q = _as_dtype(sub.quadratic(x, u), cfg.dtype)
+        t2 = time.perf_counter()
+        gains, mu, delta = _backward_with_retries(
+            st.a[:, idx], st.b[:, idx], q, u, st.k[:, idx], st.mu[idx], st.delta[idx],
+            s.lower.to(cfg.dtype), s.upper.to(cfg.dtype), cfg)
+        t3 = time.perf_counter()
+        xs, us = _forward(s.f, x, u, gains, s.alphas, s.lower, s.upper, s.angle_mask)
+        js = torch.nan_to_num(sub.value(xs, us), nan=math.inf)
+        best, cols = torch.argmin(js, dim=0), torch.arange(idx.numel(), device=idx.device)
+        j_best = js[best, cols]
+        ok = (j_best < j) & gains.ok
+        small = (j - j_best) <= cfg.relinearize_tol * j.abs()
+        st.x[:, idx] = torch.where(ok[None, :, None], xs[best, :, cols].transpose(0, 1), x)
+        st.u[:, idx] = torch.where(ok[None, :, None], us[best, :, cols].transpose(0, 1), u)
+        st.j[idx] = torch.where(ok, j_best, j)
+        st.mu[idx], st.delta[idx] = _update_reg(mu, delta, ~ok, cfg)
+        st.k[:, idx], st.gain[:, idx] = gains.k, gains.K
+        st.fresh[idx], st.done[idx], take[idx] = ok & ~small, ok & small, ok
+    clock["linearize"] += t1 - t0
+    clock["cost"] += t2 - t1
+    clock["backward"] += t3 - t2
+    clock["forward"] += time.perf_counter() - t3
+    return take
 
 
 def _backward_with_retries(

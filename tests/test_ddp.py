@@ -187,3 +187,15 @@ def test_float32_dynamics_work_and_shapes_are_checked() -> None:
     assert res.u.dtype == torch.float32 and (res.history[-1] <= res.history[0]).all()
     with pytest.raises(DDPError, match="same B"):
         solve(f, cost, x0[:2], u0)
+
+
+def test_jacobians_are_reused_only_for_unchanged_or_converged_trajectories() -> None:
+    f, cost, x0, u0 = _mlp_problem(batch=6, seed=5)
+    exact = solve(f, cost, x0, u0, DDPConfig(iterations=8, relinearize_tol=0.0))
+    # every trajectory is linearised first, then again only after an accepted step
+    expected = (u0.shape[0] - 1) * (6 + int(exact.accepted[:-1].sum()))
+    assert exact.timings["linearized_points"] == expected
+    reuse = solve(f, cost, x0, u0, DDPConfig(iterations=8, relinearize_tol=1e-3))
+    assert reuse.timings["linearized_points"] < expected
+    assert ((reuse.history[1:] - reuse.history[:-1]) <= 0).all()
+    assert torch.allclose(reuse.cost, exact.cost, rtol=2e-2)
