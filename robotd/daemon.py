@@ -93,6 +93,8 @@ class Daemon:
         """Every event so far (the demo summarises them)."""
         self.ready_at: float | None = None
         """Monotonic time the daemon last entered READY."""
+        self.design_at: float | None = None
+        """Monotonic time the controller last took a new design."""
         self._declared: list[Any] = []
         self._dirty_since: float | None = None
         self._last_status = 0.0
@@ -245,6 +247,8 @@ class Daemon:
             log.log(_LEVELS.get(event.level, logging.INFO), "%s", event.message)
             if event.kind == "state" and event.data.get("state") == State.READY.value:
                 self.ready_at = time.monotonic()
+            if event.kind == "design":
+                self.design_at = time.monotonic()
             if self.telemetry is not None:
                 self.telemetry.submit(event)
             self._publish(self._status(event.message, fault=event.message if event.level == "ERROR" else None,

@@ -1,0 +1,290 @@
+"""Daemon tick latency, CPU share, highest tick rate and discovery latency.
+
+    .venv/bin/python bench/daemon_tick.py [--seconds 10] [--ticks 600] [--plot docs/daemon_tick.png]
+
+1. Tick latency of the daemon's own work (read, observations, policy,
+   checks, write, telemetry enqueue) for llllll with telemetry on: on the
+   sim backend with the PyBullet physics (``ModularEnv.advance``) timed
+   apart and subtracted, and on the fake backend (whole tick).
+2. CPU share at 12 Hz for ``--seconds`` paced by ``Daemon.run`` (process
+   CPU time over wall time, the telemetry worker included), physics apart.
+3. Highest sustainable tick rate: ticks back to back on the fake backend,
+   1 / p99 of the tick time.
+4. Discovery latency over real Zenoh (Unix socket): all modules of
+   llllll declared -> READY, one leg plugged -> design applied, and a hung
+   module (SIGSTOP) -> removed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from modules_hw.agent import EmulatedModules, descriptors_for
+from modules_hw.design import Design
+from robotd.backends import create_backend
+from robotd.control import State, TickRecord
+from robotd.daemon import Daemon, DaemonSettings
+from robotd.messages import Goal
+from robotd.policy_source import RunnerPolicySource
+from robotd.telemetry import Telemetry, TelemetrySettings
+from robotd.zenoh_config import ZenohSettings, client_config
+
+DESIGN = Design.from_name("llllll")
+GOAL = Goal(vx=0.2, wz=0.3, enable=True)
+
+
+class PhysicsTimer:
+    """Wraps the sim env's ``advance`` to add up the time spent in physics."""
+
+    def __init__(self, backend: Any) -> None:
+        self.total = 0.0
+        self.last = 0.0
+        self.cpu = 0.0
+        self._backend = backend
+
+    def install(self) -> None:
+        env = self._backend.env
+        inner = env.advance
+
+        def timed() -> Any:
+            t0, c0 = time.perf_counter(), time.thread_time()
+            out = inner()
+            self.last = time.perf_counter() - t0
+            self.total += self.last
+            self.cpu += time.thread_time() - c0
+            return out
+
+        env.advance = timed
+
+
+def _open(backend_name: str, policy: RunnerPolicySource, tmp: Path, tag: str) -> tuple[Daemon, EmulatedModules]:
+    endpoint = f"unixsock-stream/{tmp}/{tag}.sock"
+    telemetry = Telemetry(TelemetrySettings(save=tmp / f"{tag}.rrd"))
+    daemon = Daemon(DaemonSettings(robot="bench", zenoh=ZenohSettings(listen=(endpoint,))),
+                    create_backend(backend_name, {}), policy, telemetry)
+    daemon.open()
+    modules = EmulatedModules(descriptors_for(DESIGN, "bench"), lambda: client_config([endpoint], lease_ms=500))
+    modules.start()
+    _serve_until(daemon, lambda: daemon.state == State.READY, 10.0)
+    daemon.step(Goal(enable=False))
+    daemon.step(GOAL)
+    assert daemon.state == State.ACTIVE, daemon.state
+    return daemon, modules
+
+
+def _close(daemon: Daemon, modules: EmulatedModules) -> int:
+    modules.close()
+    daemon.close()
+    assert daemon.telemetry is not None
+    daemon.telemetry.close()
+    return daemon.telemetry.drops
+
+
+def _serve_until(daemon: Daemon, pred: Any, timeout: float) -> float:
+    start = time.monotonic()
+    while not pred():
+        if time.monotonic() - start > timeout:
+            raise RuntimeError(f"timed out; daemon state {daemon.state}")
+        daemon.service(time.monotonic() + 0.002)
+    return time.monotonic() - start
+
+
+def tick_latency(policy: RunnerPolicySource, tmp: Path, ticks: int) -> dict[str, Any]:
+    """Per tick: wall time of the controller's work and CPU time of the whole step, physics apart."""
+    out: dict[str, Any] = {}
+    for name in ("sim", "fake"):
+        daemon, modules = _open(name, policy, tmp, f"lat-{name}")
+        timer = PhysicsTimer(daemon.controller.backend)
+        if name == "sim":
+            timer.install()
+        wall, cpu = [], []
+        for _ in range(ticks):
+            c0, p0 = time.thread_time(), timer.cpu
+            r: TickRecord = daemon.step(GOAL)
+            cpu.append(time.thread_time() - c0 - (timer.cpu - p0))
+            wall.append(r.work_s - (timer.last if name == "sim" else 0.0))
+            time.sleep(0.002)  # let the telemetry worker run as it would between real ticks
+        drops = _close(daemon, modules)
+        wall_ms, cpu_ms = 1e3 * np.array(wall[10:]), 1e3 * np.array(cpu[10:])
+        out[name] = {"p50": float(np.percentile(wall_ms, 50)), "p99": float(np.percentile(wall_ms, 99)),
+                     "cpu_p50": float(np.percentile(cpu_ms, 50)), "cpu_p99": float(np.percentile(cpu_ms, 99)),
+                     "max": float(wall_ms.max()), "drops": drops, "samples": wall_ms,
+                     "physics_ms": 1e3 * timer.total / ticks if name == "sim" else 0.0}
+    return out
+
+
+def cpu_share(policy: RunnerPolicySource, tmp: Path, seconds: float) -> dict[str, float]:
+    daemon, modules = _open("sim", policy, tmp, "cpu")
+    timer = PhysicsTimer(daemon.controller.backend)
+    timer.install()
+    publisher = threading.Event()
+
+    def feed() -> None:  # goals as teleop would send them, over Zenoh at 20 Hz
+        endpoint = daemon.settings.zenoh.listen[0]
+        with __import__("zenoh").open(client_config([endpoint])) as s:
+            while not publisher.wait(0.05):
+                s.put("robotd/bench/goal", Goal(vx=0.2, wz=0.3, enable=True).encode())
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    stop = threading.Event()
+    ticks_before, misses_before = daemon.controller.timing.ticks, daemon.controller.timing.misses
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    threading.Timer(seconds, stop.set).start()
+    daemon.run(stop)
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    publisher.set()
+    feeder.join()
+    ticks = daemon.controller.timing.ticks - ticks_before
+    misses = daemon.controller.timing.misses - misses_before
+    state = daemon.state
+    drops = _close(daemon, modules)
+    return {"wall": wall, "ticks": ticks, "rate": ticks / wall, "cpu_pct": 100 * cpu / wall,
+            "physics_pct": 100 * timer.cpu / wall, "daemon_pct": 100 * (cpu - timer.cpu) / wall,
+            "misses": misses, "drops": drops, "active": float(state == State.ACTIVE)}
+
+
+def max_rate(policy: RunnerPolicySource, tmp: Path, ticks: int) -> dict[str, float]:
+    daemon, modules = _open("fake", policy, tmp, "rate")
+    t0 = time.perf_counter()
+    work = [daemon.step(GOAL).work_s for _ in range(ticks)]
+    wall = time.perf_counter() - t0
+    drops = _close(daemon, modules)
+    p99 = float(np.percentile(work[10:], 99))
+    return {"rate_mean": ticks / wall, "rate_p99": 1.0 / p99, "drops": drops}
+
+
+HUNG = """
+import sys, time, zenoh
+from modules_hw.agent import ModuleAgent
+from modules_hw.descriptor import Descriptor
+from robotd.zenoh_config import client_config
+s = zenoh.open(client_config([sys.argv[1]], lease_ms=int(sys.argv[2])))
+t0 = time.monotonic()  # CLOCK_MONOTONIC: the same clock as the daemon's process
+ModuleAgent(s, Descriptor("leg-p2", "leg", "bench", "body", 2))
+print(t0, flush=True)
+time.sleep(60)
+"""
+
+
+def discovery(policy: RunnerPolicySource, tmp: Path, repeats: int) -> dict[str, list[float]]:
+    endpoint = f"unixsock-stream/{tmp}/disc.sock"
+    zs = ZenohSettings(listen=(endpoint,))
+    daemon = Daemon(DaemonSettings(robot="bench", zenoh=zs), create_backend("fake", {}), policy).open()
+    stop = threading.Event()
+    runner = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
+    runner.start()
+    factory = lambda: client_config([endpoint], lease_ms=zs.module_lease_ms)  # noqa: E731
+    full, one, hung = [], [], []
+    limbs = EmulatedModules(descriptors_for(Design.from_name("lnllll"), "bench"), factory)
+    for _ in range(repeats):
+        daemon.ready_at = None
+        t0 = time.monotonic()
+        limbs.start()
+        while daemon.ready_at is None or daemon.controller.design is None or \
+                daemon.controller.design.label() != "lnllll":
+            time.sleep(0.001)
+        full.append(daemon.ready_at - t0)
+        one.append(_plug_one(daemon, endpoint, zs.module_lease_ms, hung))
+        limbs.close()
+        while daemon.state != State.DISCOVERING:
+            time.sleep(0.005)
+    stop.set()
+    runner.join()
+    daemon.close()
+    return {"join_all": full, "join_one": one, "hung": hung}
+
+
+def _plug_one(daemon: Daemon, endpoint: str, lease_ms: int, hung: list[float]) -> float:
+    proc = subprocess.Popen([sys.executable, "-c", HUNG, endpoint, str(lease_ms)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        t0 = float(proc.stdout.readline())  # just before the agent declared its token
+        while daemon.design_at is None or daemon.design_at < t0:
+            time.sleep(0.001)
+        joined = (daemon.design_at or t0) - t0
+        proc.send_signal(signal.SIGSTOP)
+        t1 = time.monotonic()
+        while daemon.controller.design is not None and daemon.controller.design.label() == "llllll":
+            time.sleep(0.001)
+        hung.append(time.monotonic() - t1)
+        return joined
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def plot(path: Path, lat: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name in ("sim", "fake"):
+        ax.hist(lat[name]["samples"], bins=60, alpha=0.6, label=f"{name} backend (physics apart)")
+    ax.axvline(2.0, color="k", ls="--", label="2 ms target (p99)")
+    ax.set_xlabel("daemon work per tick [ms]")
+    ax.set_ylabel("ticks")
+    ax.set_title("llllll, telemetry on, 1 torch thread")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    logging.getLogger("robotd").setLevel(logging.ERROR)
+    logging.getLogger("modules_hw").setLevel(logging.ERROR)
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--ticks", type=int, default=600)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--plot", type=Path, default=None)
+    args = p.parse_args()
+    policy = RunnerPolicySource.fresh()
+    with tempfile.TemporaryDirectory(prefix="robotd-bench-") as tmp_name:
+        tmp = Path(tmp_name)
+        t_start = time.perf_counter()
+        lat = tick_latency(policy, tmp, args.ticks)
+        print(f"[{time.perf_counter() - t_start:.0f} s]")
+        for name in ("sim", "fake"):
+            r = lat[name]
+            print(f"tick {name:4s}: wall p50 {r['p50']:.3f} ms p99 {r['p99']:.3f} ms max {r['max']:.2f} ms | "
+                  f"CPU p50 {r['cpu_p50']:.3f} ms p99 {r['cpu_p99']:.3f} ms | telemetry drops {r['drops']}" + (f"  (physics {r['physics_ms']:.2f} ms/tick apart)"
+                                                       if name == "sim" else ""))
+        cpu = cpu_share(policy, tmp, args.seconds)
+        print(f"[{time.perf_counter() - t_start:.0f} s]")
+        print(f"12 Hz for {cpu['wall']:.1f} s: {cpu['ticks']} ticks ({cpu['rate']:.2f} Hz), CPU {cpu['cpu_pct']:.1f} % "
+              f"of one core = daemon {cpu['daemon_pct']:.1f} % + physics {cpu['physics_pct']:.1f} %, "
+              f"deadline misses {cpu['misses']}, telemetry drops {cpu['drops']}")
+        rate = max_rate(policy, tmp, args.ticks)
+        print(f"highest tick rate (fake backend, telemetry on): mean {rate['rate_mean']:.0f} Hz, "
+              f"1/p99 {rate['rate_p99']:.0f} Hz, telemetry drops {rate['drops']}")
+        print(f"[{time.perf_counter() - t_start:.0f} s]")
+        disc = discovery(policy, tmp, args.repeats)
+        print(f"[{time.perf_counter() - t_start:.0f} s]")
+        for key, what in (("join_all", "6 modules declared -> READY"), ("join_one", "one leg declared -> READY"),
+                          ("hung", "hung module (SIGSTOP) -> removed")):
+            ms = 1e3 * np.array(disc[key])
+            print(f"{what}: median {np.median(ms):.1f} ms, max {ms.max():.1f} ms over {len(ms)}")
+    if args.plot:
+        plot(args.plot, lat)
+        print(f"plot: {args.plot}")
+    print(f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"daemon_tick_p99_ms: {lat['sim']['p99']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
