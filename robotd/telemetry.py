@@ -4,19 +4,25 @@ The control loop calls :meth:`Telemetry.submit` (never blocks: when the
 queue is full the item is dropped and counted). The worker logs to one
 ``rr.RecordingStream`` under ``robot/``:
 
-==================================  ==============================================
-``robot/design``                    design graph (GraphNodes + GraphEdges)
-``robot/joints/<uid>/<joint>/<q>``  ``position``, ``velocity``, ``velocity_cmd``,
-                                    ``torque_ff``, ``torque`` (Scalars)
-``robot/body/attitude/<a>``         ``roll``, ``pitch``, ``yaw`` [rad]
-``robot/body/rate/<a>``             ``wx``, ``wy``, ``wz`` body rates [rad/s]
-``robot/velocity/goal/<c>``         commanded ``vx``, ``vy``, ``wz`` (yaw frame)
-``robot/velocity/achieved/<c>``     achieved ``vx``, ``vy``, ``wz`` (where known)
-``robot/loop/<m>``                  ``work_ms``, ``deadline_misses``, ``telemetry_drops``
-``robot/state``                     state code (0 DISCOVERING .. 3 SAFE_STOP)
-``robot/events``                    TextLog: joins, leaves, state changes, faults
-``robot/world/links``               Boxes3D at the link poses (sim)
-==================================  ==============================================
+===================================  =============================================
+``robot/design``                     design graph (GraphNodes + GraphEdges)
+``robot/joints/<uid>/<quantity>``    one series per joint of the module (named
+                                     after the joint): ``position``,
+                                     ``velocity``, ``velocity_cmd``,
+                                     ``torque_ff``, ``torque``
+``robot/body/attitude``              roll, pitch, yaw [rad]
+``robot/body/rate``                  wx, wy, wz body rates [rad/s]
+``robot/velocity/goal``              commanded vx, vy, wz (yaw frame)
+``robot/velocity/achieved``          achieved vx, vy, wz (where known: sim)
+``robot/loop/<m>``                   ``work_ms``, ``deadline_misses``,
+                                     ``telemetry_drops``
+``robot/state``                      state code (0 DISCOVERING .. 3 SAFE_STOP)
+``robot/events``                     TextLog: joins, leaves, state changes, faults
+``robot/world/links``                Boxes3D around the links (sim)
+===================================  =============================================
+
+A module's joints share one entity per quantity (one series per joint) so a
+tick costs a few dozen log calls, not one per joint and quantity.
 
 Timelines: ``tick`` (sequence) and ``time`` (the backend's clock).
 Sinks: a file (``save``), a viewer (``connect``), or a gRPC server (``serve``).
@@ -44,8 +50,6 @@ log = logging.getLogger(__name__)
 
 STATE_CODES = {State.DISCOVERING: 0, State.READY: 1, State.ACTIVE: 2, State.SAFE_STOP: 3}
 _JOINT_FIELDS = ("position", "velocity", "velocity_cmd", "torque_ff", "torque")
-_AXES = {"attitude": ("roll", "pitch", "yaw"), "rate": ("wx", "wy", "wz")}
-_VEL = ("vx", "vy", "wz")
 
 
 @dataclass(frozen=True)
@@ -109,8 +113,10 @@ class Telemetry:
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=settings.queue_size)
         self._thread = threading.Thread(target=self._work, name="telemetry", daemon=True)
         self._design_label: str | None = None
+        self._slices: list[tuple[str, slice]] = []
         self._error: BaseException | None = None
         self._open_sinks()
+        self._log_static()
         self._thread.start()
 
     def _open_sinks(self) -> None:
@@ -122,6 +128,12 @@ class Telemetry:
         if s.serve:
             self.serve_url = self.rec.serve_grpc(default_blueprint=bp)
             log.warning("telemetry served at %s (open it with: rerun %s)", self.serve_url, self.serve_url)
+
+    def _log_static(self) -> None:
+        for path, names in (("robot/body/attitude", ["roll", "pitch", "yaw"]), ("robot/body/rate", ["wx", "wy", "wz"]),
+                            ("robot/velocity/goal", ["vx", "vy", "wz"]),
+                            ("robot/velocity/achieved", ["vx", "vy", "wz"])):
+            self.rec.log(path, rr.SeriesLines(names=names), static=True)
 
     # -- producer side (the control loop) ---------------------------------------------
 
@@ -170,37 +182,40 @@ class Telemetry:
         rec.log("robot/loop/work_ms", rr.Scalars(1e3 * r.work_s))
         rec.log("robot/loop/deadline_misses", rr.Scalars(r.deadline_misses))
         rec.log("robot/loop/telemetry_drops", rr.Scalars(self.drops))
-        for k, name in enumerate(_VEL):
-            rec.log(f"robot/velocity/goal/{name}", rr.Scalars(r.goal[k]))
+        rec.log("robot/velocity/goal", rr.Scalars(r.goal))
         fb = r.feedback
         if fb is None or r.design is None:
             return
-        for group, names in _AXES.items():
-            values = fb.imu.rpy if group == "attitude" else fb.imu.gyro
-            for name, value in zip(names, values, strict=True):
-                rec.log(f"robot/body/{group}/{name}", rr.Scalars(float(value)))
+        rec.log("robot/body/attitude", rr.Scalars(fb.imu.rpy))
+        rec.log("robot/body/rate", rr.Scalars(fb.imu.gyro))
         if fb.base_state is not None:
-            self._log_achieved(fb.base_state)
+            base = fb.base_state
+            c, s = np.cos(base[5]), np.sin(base[5])
+            rec.log("robot/velocity/achieved",
+                    rr.Scalars([c * base[6] + s * base[7], -s * base[6] + c * base[7], base[11]]))
         self._log_joints(r)
-
-    def _log_achieved(self, base: np.ndarray) -> None:
-        c, s = np.cos(base[5]), np.sin(base[5])
-        achieved = (c * base[6] + s * base[7], -s * base[6] + c * base[7], base[11])
-        for name, value in zip(_VEL, achieved, strict=True):
-            self.rec.log(f"robot/velocity/achieved/{name}", rr.Scalars(float(value)))
 
     def _log_joints(self, r: TickRecord) -> None:
         assert r.feedback is not None and r.design is not None
         fb, cmd = r.feedback, r.command
         zeros = np.zeros_like(fb.position)
         columns = (fb.position, fb.velocity, cmd.velocity if cmd else zeros, cmd.torque if cmd else zeros, fb.torque)
-        for j, name in enumerate(r.design.joint_names()):
-            path = "robot/joints/" + name.replace(".", "/")
+        for uid, joints in self._slices:
             for field_name, values in zip(_JOINT_FIELDS, columns, strict=True):
-                self.rec.log(f"{path}/{field_name}", rr.Scalars(float(values[j])))
+                self.rec.log(f"robot/joints/{uid}/{field_name}", rr.Scalars(values[joints]))
 
     def _log_design(self, design: Design) -> None:
         self._design_label = design.label()
+        self._slices = []
+        start = 0
+        for m in design.modules:
+            joints = design.catalog[m.type].joints
+            if joints:
+                self._slices.append((m.uid, slice(start, start + len(joints))))
+                names = [j.name for j in joints]
+                for field_name in _JOINT_FIELDS:
+                    self.rec.log(f"robot/joints/{m.uid}/{field_name}", rr.SeriesLines(names=names), static=True)
+            start += len(joints)
         ids = [m.uid for m in design.modules]
         labels = [f"{m.uid} ({m.type})" for m in design.modules]
         self.rec.log("robot/design", rr.GraphNodes(ids, labels=labels))

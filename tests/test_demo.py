@@ -41,7 +41,7 @@ def test_demo_json_summary_with_hotplug(tmp_path: Path) -> None:
     entities = read_rrd(rrd)
     nodes = [v for _, v in entities["/robot/design"]["GraphNodes:node_ids"]]
     assert len(nodes[0]) == 7 and len(nodes[-1]) == 6
-    assert "/robot/world/links" in entities and "/robot/velocity/achieved/vx" in entities
+    assert "/robot/world/links" in entities and "/robot/velocity/achieved" in entities
 
 
 def test_demo_table_on_the_fake_backend(tmp_path: Path) -> None:

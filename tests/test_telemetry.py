@@ -38,6 +38,10 @@ def scalars(rrd: dict[str, Any], entity: str) -> dict[int, float]:
     return {t: v[0] for t, v in rrd[entity]["Scalars:scalars"]}
 
 
+def series(rrd: dict[str, Any], entity: str) -> dict[int, list[float]]:
+    return {t: v for t, v in rrd[entity]["Scalars:scalars"]}
+
+
 def test_daemon_recording_holds_the_expected_entities_and_values(
     tmp_path: Path, endpoint: str, policy: RunnerPolicySource  # noqa: F811
 ) -> None:
@@ -73,23 +77,26 @@ def test_daemon_recording_holds_the_expected_entities_and_values(
 
     active = [r for r in records if r.state == State.ACTIVE and r.command is not None]
     assert len(active) >= 10
-    pos = scalars(rrd, "/robot/joints/leg-p1/elbow/position")
-    cmd = scalars(rrd, "/robot/joints/wheel-p3/drive/velocity_cmd")
-    ff = scalars(rrd, "/robot/joints/leg-p1/base/torque_ff")
+    pos = series(rrd, "/robot/joints/leg-p1/position")
+    cmd = series(rrd, "/robot/joints/wheel-p3/velocity_cmd")
+    ff = series(rrd, "/robot/joints/leg-p1/torque_ff")
+    goals = series(rrd, "/robot/velocity/goal")
     names = active[0].design.joint_names()  # type: ignore[union-attr]
+    leg, wheel = names.index("leg-p1.base"), names.index("wheel-p3.steer")
     for r in active:
-        assert pos[r.tick] == pytest.approx(r.feedback.position[names.index("leg-p1.elbow")])  # type: ignore[union-attr]
-        assert cmd[r.tick] == pytest.approx(r.command.velocity[names.index("wheel-p3.drive")])  # type: ignore[union-attr]
-        assert ff[r.tick] == pytest.approx(r.command.torque[names.index("leg-p1.base")])  # type: ignore[union-attr]
-    goal_vx, goal_wz = scalars(rrd, "/robot/velocity/goal/vx"), scalars(rrd, "/robot/velocity/goal/wz")
-    assert [goal_vx[r.tick] for r in active] == pytest.approx([0.2] * len(active))
-    assert [goal_wz[r.tick] for r in active] == pytest.approx([-0.3] * len(active))
+        assert r.feedback is not None and r.command is not None
+        np.testing.assert_allclose(pos[r.tick], r.feedback.position[leg:leg + 3])
+        np.testing.assert_allclose(cmd[r.tick], r.command.velocity[wheel:wheel + 2])
+        np.testing.assert_allclose(ff[r.tick], r.command.torque[leg:leg + 3])
+        np.testing.assert_allclose(goals[r.tick], [0.2, 0.0, -0.3])
+    assert [v for _, v in rrd["/robot/joints/leg-p1/position"]["SeriesLines:names"]][-1] == ["base", "shoulder", "elbow"]
     states = scalars(rrd, "/robot/state")
     assert STATE_CODES[State.ACTIVE] in states.values() and STATE_CODES[State.READY] in states.values()
     assert all(v > 0 for v in scalars(rrd, "/robot/loop/work_ms").values())
-    for entity in ("/robot/body/attitude/roll", "/robot/body/rate/wz", "/robot/velocity/achieved/vx",
-                   "/robot/loop/deadline_misses", "/robot/loop/telemetry_drops", "/robot/joints/leg-p1/base/torque"):
+    for entity in ("/robot/body/attitude", "/robot/body/rate", "/robot/velocity/achieved",
+                   "/robot/loop/deadline_misses", "/robot/loop/telemetry_drops", "/robot/joints/leg-p1/torque"):
         assert scalars(rrd, entity), entity
+    assert len(series(rrd, "/robot/body/attitude")[active[0].tick]) == 3
     texts = [v[0] for _, v in rrd["/robot/events"]["TextLog:text"]]
     assert any("module leg-p6 (leg) left" in t for t in texts)
     assert any("READY -> ACTIVE" in t for t in texts)
