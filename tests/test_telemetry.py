@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 from rerun.chunk import RrdReader
 from test_discovery import endpoint, label, make_daemon, modules_for, policy, serve_until  # noqa: F401
 
