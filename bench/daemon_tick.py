@@ -187,7 +187,9 @@ def discovery(policy: RunnerPolicySource, tmp: Path, repeats: int) -> dict[str, 
     runner = threading.Thread(target=daemon.run, args=(stop,), daemon=True)
     runner.start()
     factory = lambda: client_config([endpoint], lease_ms=zs.module_lease_ms)  # noqa: E731
-    full, one, hung = [], [], []
+    full: list[float] = []
+    one: list[float] = []
+    hung: list[float] = []
     limbs = EmulatedModules(descriptors_for(Design.from_name("lnllll"), "bench"), factory)
     for _ in range(repeats):
         daemon.ready_at = None

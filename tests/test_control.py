@@ -170,8 +170,9 @@ def test_commands_clamped_to_limits_and_scales() -> None:
     ctl.set_design(Design.from_name("wnwwnw"))
     activate(ctl)
     rec = ctl.tick()
+    assert rec.command is not None
     vmax = np.array([1.466, 3.14] * 4)
-    np.testing.assert_allclose(np.abs(rec.command.velocity), 0.5 * vmax)  # type: ignore[union-attr]
+    np.testing.assert_allclose(np.abs(rec.command.velocity), 0.5 * vmax)
 
 
 def test_policy_sees_the_previous_ticks_observation() -> None:
