@@ -132,6 +132,8 @@ class Controller:
         self._configured = False
         self._active_backend = False
         self._transports: Mapping[str, Mapping[str, Any]] | None = None
+        self._goal_rejections = 0
+        self._last_rejection_event = -math.inf
         self._limits = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
 
     # -- events ---------------------------------------------------------------------
@@ -156,7 +158,12 @@ class Controller:
         try:
             goal.check_limits(lim.max_speed, lim.max_yaw_rate)
         except MessageError as exc:
-            self._emit("goal_rejected", f"goal rejected: {exc}", "WARN", seq=goal.seq)
+            self._goal_rejections += 1
+            now = self.clock()
+            if now - self._last_rejection_event >= 1.0:  # a sender stuck over the limit: once a second
+                self._last_rejection_event = now
+                self._emit("goal_rejected", f"goal rejected: {exc} ({self._goal_rejections} so far)", "WARN",
+                           seq=goal.seq)
             return
         self._goal, self._goal_at = goal, self.clock()
 

@@ -227,14 +227,20 @@ class Daemon:
         period = self.controller.policy_source.dt
         deadline = time.monotonic()
         ticks = 0
-        while not stop.is_set() and (max_ticks is None or ticks < max_ticks):
-            lateness = max(0.0, time.monotonic() - deadline)
-            self.step(lateness=lateness)
-            ticks += 1
-            deadline += period
-            if time.monotonic() > deadline + period:
-                deadline = time.monotonic()  # far behind: skip rather than rush
-            self.service(deadline)
+        try:
+            while not stop.is_set() and (max_ticks is None or ticks < max_ticks):
+                lateness = max(0.0, time.monotonic() - deadline)
+                self.step(lateness=lateness)
+                ticks += 1
+                deadline += period
+                if time.monotonic() > deadline + period:
+                    deadline = time.monotonic()  # far behind: skip rather than rush
+                self.service(deadline)
+        except BaseException as exc:
+            # A bug or an interrupt: zero the actuators before the error goes on.
+            self.controller.estop(f"daemon loop stopped by {type(exc).__name__}")
+            self._flush_events()
+            raise
 
     # -- events and status ------------------------------------------------------------
 

@@ -105,14 +105,18 @@ def test_stale_absent_and_disabled_goals_give_zero_commands() -> None:
 
 
 def test_goal_beyond_limits_is_rejected_with_an_event() -> None:
-    ctl, _, _, _ = make()
+    ctl, _, _, clock = make()
     activate(ctl)
     ctl.drain_events()
     ctl.set_goal(Goal(vx=5.0, enable=True))
     events = ctl.drain_events()
     assert [e.kind for e in events] == ["goal_rejected"] and "exceeds" in events[0].message
+    for _ in range(20):  # a sender stuck over the limit is reported once a second, not per goal
+        ctl.set_goal(Goal(wz=-9.0, enable=True))
+    assert ctl.drain_events() == []
+    clock.now += 1.0
     ctl.set_goal(Goal(wz=-9.0, enable=True))
-    assert ctl.drain_events()[0].kind == "goal_rejected"
+    assert "22 so far" in ctl.drain_events()[0].message  # the vx=5 one, 20 silent, this one
 
 
 def test_estop_latches_until_reset() -> None:
