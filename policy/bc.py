@@ -11,6 +11,7 @@ vectorised forward pass over a GraphBatch of all of them.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -90,6 +91,8 @@ class BCResult:
     """Mean squared error of the velocity set points on held-out pairs."""
     pairs: int
     """Training pairs over all designs."""
+    steps: int
+    """Optimiser steps taken (fewer than configured when the wall-time cap was reached)."""
 
 
 def _split(data: BCData, frac: float, gen: torch.Generator) -> tuple[BCData, BCData]:
@@ -132,8 +135,14 @@ def train_bc(
     layouts_ = [PolicyLayout.of(d) for d in designs]
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     tail: list[float] = []
+    deadline = time.monotonic() + cfg.max_seconds if cfg.max_seconds > 0 else float("inf")
     bar = trange(cfg.steps, desc="bc", disable=not progress)
+    steps_done = 0
     for step in bar:
+        if time.monotonic() > deadline:
+            bar.write(f"bc: wall-time cap of {cfg.max_seconds:.0f} s reached after {step} steps")
+            break
+        steps_done = step + 1
         idx = [torch.randint(len(d), (cfg.batch_per_design,), generator=gen) for d in train]
         inputs = [d.inputs[i] + torch.randn(len(i), d.inputs.shape[1], generator=gen) * d.noise
                   for d, i in zip(train, idx, strict=True)]
@@ -145,9 +154,9 @@ def train_bc(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if step >= cfg.steps * 0.9:
-            tail.append(loss.item())
+        tail = (tail + [loss.item()])[-max(10, cfg.steps // 10):]
         if step % 50 == 0:
             bar.set_postfix(loss=f"{loss.item():.3f}")
     val_loss, val_mse = evaluate_bc(net, val, cfg.torque_weight)
-    return BCResult(float(np.mean(tail)) if tail else float("nan"), val_loss, val_mse, sum(len(d) for d in train))
+    return BCResult(float(np.mean(tail)) if tail else float("nan"), val_loss, val_mse,
+                    sum(len(d) for d in train), steps_done)

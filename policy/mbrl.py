@@ -163,7 +163,7 @@ class Loop:
         )
         save_checkpoint(self.policy_path(i), net, manifest)
         return {"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,
-                "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs}
+                "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs, "bc_steps": result.steps}
 
     def evaluate(self, i: int) -> dict[str, Any]:
         results = _evaluate(self.policy_path(i), design_set(self.cfg.eval.designs), self.cfg, self.progress)

@@ -89,6 +89,10 @@ class ModelConfig:
     """Steps per +1 design per step."""
     val_windows: int = 200
     """Validation windows per design (validated at the end of each fit)."""
+    first_max_seconds: float = 0.0
+    """Wall-time cap of the first fit [s] (0: none); the fit stops early at the cap."""
+    refit_max_seconds: float = 0.0
+    """Wall-time cap of each refit [s] (0: none)."""
 
     def gnn(self) -> GNNConfig:
         """The GNN sizes of the model."""
@@ -146,6 +150,8 @@ class BCConfig:
     """Samples per design per step (all designs every step)."""
     torque_weight: float = 0.25
     """Weight of the feed-forward torque NLL."""
+    max_seconds: float = 0.0
+    """Wall-time cap of each BC stage [s] (0: none); training stops early at the cap."""
     noise_rpy: float = 2e-3
     """Measurement noise std on roll and pitch [rad]."""
     noise_ang_vel: float = 5e-3

@@ -10,6 +10,7 @@ the error is comparable across iterations.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -88,6 +89,23 @@ def _train_config(cfg: MBRLConfig, refit: bool, n_designs: int, seed: int) -> Tr
     )
 
 
+def _train(trainer: ModelTrainer, steps: int, max_seconds: float, progress: bool) -> dict[str, Any]:
+    """``steps`` optimiser steps or until the wall-time cap, then one validation."""
+    from tqdm import tqdm
+
+    deadline = time.monotonic() + max_seconds if max_seconds > 0 else float("inf")
+    with tqdm(total=steps, desc="model", unit="step", disable=not progress) as bar:
+        while trainer.step < steps:
+            if time.monotonic() > deadline:
+                bar.write(f"model: wall-time cap of {max_seconds:.0f} s reached after {trainer.step} steps")
+                break
+            loss = trainer.train_step()
+            bar.update(1)
+            if trainer.step % 10 == 0:
+                bar.set_postfix(loss=f"{loss:.3f}", H=trainer.horizon(trainer.step))
+    return trainer.validate()
+
+
 def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, TrajData]],
               previous: Path | None, out: Path, seed: int, progress: bool = True) -> dict[str, Any]:
     """Fit (``previous`` None) or refit the model; save it as a checkpoint at ``out``; return figures."""
@@ -112,11 +130,12 @@ def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, 
         trainer = ModelTrainer(model, train, val, tcfg)
         trainer.fit_normalisation()
     model.train()
-    result = trainer.run(tcfg.steps, progress=progress)
+    cap = cfg.model.refit_max_seconds if refit else cfg.model.first_max_seconds
+    result = _train(trainer, tcfg.steps, cap, progress)
     manifest = make_manifest("model", "gnn", DEFAULT_CATALOG, cfg.model.gnn(), designs=names,
                              normalisation={"enabled": True}, train=tcfg.to_json(),
                              validation={"error": result.get("error"), "baseline": result.get("baseline")})
     save_checkpoint(out, model, manifest)
     return {"model_val_error": float(result.get("error", np.nan)),
-            "model_val_baseline": float(result.get("baseline", np.nan)), "model_steps": tcfg.steps,
+            "model_val_baseline": float(result.get("baseline", np.nan)), "model_steps": trainer.step,
             "model_train_episodes": int(sum(r.num_episodes for r in train.values()))}

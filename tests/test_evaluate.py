@@ -92,3 +92,27 @@ def test_set_means_split_training_and_transfer() -> None:
     js = eval_report.to_json(results)
     assert js["min_transfer"] == pytest.approx(0.1)
     json.dumps(js)
+
+
+def test_eval_command_prints_json_and_writes_reports(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from policy.checkpoint import fresh_policy_checkpoint
+
+    ckpt = fresh_policy_checkpoint(tmp_path / "policy")
+    out = tmp_path / "eval"
+    proc = subprocess.run(
+        [sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--designs", "wnwwnw,lllllw",
+         "--windows", "1", "--workers", "1", "--out", str(out), "--json", "--quiet"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    js = json.loads(proc.stdout)
+    assert set(js["designs"]) == {"wnwwnw", "lllllw"}
+    assert set(js["means"]) == {"train", "transfer", "all"}
+    assert all(len(v["per_goal"]) == 6 for v in js["designs"].values())
+    assert (out / "eval.png").exists() and (out / "eval.csv").exists()
+    bad = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(tmp_path / "nope")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "manifest.json is missing" in bad.stderr

@@ -1,0 +1,92 @@
+"""``robotd eval``: the velocity-matching metric of a policy checkpoint, per design, in PyBullet.
+
+::
+
+    robotd eval --policy robotd/assets/policy --designs train
+    robotd eval --policy runs/cpu/policy --designs all --workers 2 --out runs/cpu/eval --json
+    robotd eval --policy runs/cpu/policy --designs train --also hc-mlp=runs/cpu/hc_mlp/policy
+
+Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
+the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each;
+writes ``eval.csv``, ``eval.md`` and a box plot ``eval.png`` of the training
+vs transfer designs to ``--out``, prints the markdown table (or, with
+``--json``, the per-design values and set means).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HELP = "evaluate a policy checkpoint with the velocity-matching metric on designs in PyBullet"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", required=True, type=Path, help="policy checkpoint directory (weights.pt + manifest.json)")
+    p.add_argument("--designs", default="train", help="train, transfer, all or comma-separated names (default train)")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (default: all cores)")
+    p.add_argument("--windows", type=int, default=4, help="10-step metric windows per test goal (default 4)")
+    p.add_argument("--out", type=Path, default=Path("eval-results"), help="directory for eval.csv/.md/.png")
+    p.add_argument("--also", action="append", default=[], metavar="LABEL=CKPT",
+                   help="another policy evaluated on the same designs, drawn beside it in the box plot")
+    p.add_argument("--seed", type=int, default=0, help="reset seed of the first test goal")
+    p.add_argument("--json", action="store_true", help="print per-design values and set means as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _designs(spec: str) -> list[str]:
+    from modules_hw.design import DesignError, design_set
+    from robotd.errors import ConfigError
+
+    try:
+        return design_set(spec)
+    except DesignError as exc:
+        raise ConfigError(f"--designs {spec!r}: {exc}") from exc
+
+
+def _others(items: list[str]) -> dict[str, Path]:
+    from robotd.errors import ConfigError
+
+    out = {}
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            raise ConfigError(f"--also {item!r}: give LABEL=CHECKPOINT, e.g. hc-mlp=runs/cpu/hc_mlp/policy")
+        out[label] = Path(path)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from policy import eval_report
+    from policy.checkpoint import read_manifest
+    from policy.evaluate import EvalSettings, default_workers, evaluate_designs
+    from policy.mbrl import CheckpointPolicy
+    from robotd.errors import ConfigError
+
+    if args.windows < 1:
+        raise ConfigError("--windows must be at least 1")
+    names = _designs(args.designs)
+    policies = {"policy": args.policy, **_others(args.also)}
+    for path in policies.values():
+        read_manifest(path, kind="policy")  # a clear error before any simulation starts
+    settings = EvalSettings(windows=args.windows, seed=args.seed)
+    workers = default_workers(args.workers)
+    results = {label: evaluate_designs(names, CheckpointPolicy(path), settings, workers, not args.quiet)
+               for label, path in policies.items()}
+    main = results["policy"]
+    paths = eval_report.write_all(main, args.out)
+    if len(results) > 1:
+        eval_report.box_plot(results, paths["png"])
+    for label, res in results.items():
+        if label != "policy":
+            eval_report.write_all(res, args.out / label)
+    if args.json:
+        out = {label: eval_report.to_json(res) for label, res in results.items()}
+        json.dump(out["policy"] if len(out) == 1 else out, sys.stdout, indent=1)
+        print()
+    else:
+        print(eval_report.to_markdown(main))
+        print(f"wrote {paths['csv']}, {paths['md']}, {paths['png']}")
+    return 0

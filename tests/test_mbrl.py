@@ -1,0 +1,135 @@
+"""The MBRL loop end to end at tiny sizes: interrupted, resumed, finished, loadable checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from modules_hw.design import Design
+from policy.mbrl_config import TrainConfigError, load_config
+from policy.runtime import PolicyRunner
+
+TINY = """
+designs = ["wnwwnw", "lnllnl"]
+iterations = 2
+threads = 1
+
+[collect]
+rollouts_per_joint = 1
+steps = 30
+workers = 1
+
+[model]
+hidden = 32
+internal = 24
+message = 8
+lstm_hidden = 12
+first_steps = 40
+refit_steps = 10
+batch_per_design = 16
+max_seq_len = 3
+seq_len_every = 10
+designs_every = 10
+val_windows = 20
+
+[trajopt]
+runs_per_design = 3
+replans = 2
+iters_first = 2
+iters_after = 1
+
+[bc]
+hidden = 32
+internal = 24
+message = 8
+lstm_hidden = 12
+steps = 20
+batch_per_design = 16
+
+[eval]
+designs = "wnwwnw"
+final_designs = "wnwwnw,lnllnl"
+windows = 1
+workers = 1
+"""
+
+
+def _train(config: Path, run: Path) -> subprocess.Popen[str]:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, "-m", "robotd.cli", "train", "--config", str(config), "--run", str(run)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+    )
+
+
+@pytest.mark.slow
+def test_tiny_run_resumes_after_a_kill_and_ships_a_loadable_policy(tmp_path: Path) -> None:
+    config, run = tmp_path / "tiny.toml", tmp_path / "run"
+    config.write_text(TINY)
+    first = _train(config, run)
+    marker = run / "stages" / "model_1.json"
+    deadline = time.monotonic() + 120
+    while not marker.exists() and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert marker.exists(), "the model stage never finished"
+    first.send_signal(signal.SIGKILL)  # hard interruption in the middle of trajopt_1
+    first.wait()
+    model_stamp = (run / "iter1" / "model" / "weights.pt").stat().st_mtime_ns
+    assert not (run / "stages" / "final.json").exists()
+
+    second = _train(config, run)
+    out, _ = second.communicate(timeout=240)
+    assert second.returncode == 0, out
+    log = (run / "train.log").read_text()
+    assert "stage collect: already finished, skipped" in log
+    assert "stage model_1: already finished, skipped" in log
+    assert (run / "iter1" / "model" / "weights.pt").stat().st_mtime_ns == model_stamp
+    for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "bc_2", "eval_2", "final"):
+        assert (run / "stages" / f"{stage}.json").exists(), stage
+
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [r["iteration"] for r in rows] == ["1", "2"]
+    assert {"model_val_error", "mpc_metric", "bc_val_loss", "policy_metric_train"} <= set(rows[0])
+    assert (run / "metrics.png").read_bytes()[:4] == b"\x89PNG"
+    timing = (run / "timing.md").read_text()
+    assert "| trajopt_2 |" in timing and "| total |" in timing
+
+    manifest = json.loads((run / "policy" / "manifest.json").read_text())
+    assert manifest["kind"] == "policy" and manifest["designs"] == ["wnwwnw", "lnllnl"]
+    assert set(manifest["evaluation"]["designs"]) == {"wnwwnw", "lnllnl"}
+    runner = PolicyRunner.from_checkpoint(run / "policy", Design.from_name("lnllnl"))
+    outs = runner.act([np.zeros(8)] + [np.zeros(6)] * 4)
+    assert [o.shape for o in outs] == [(0,), (6,), (6,), (6,), (6,)]
+    assert all(np.isfinite(o).all() for o in outs)
+
+
+def test_config_errors_name_the_problem(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[model]\nhiden = 3\n")
+    with pytest.raises(TrainConfigError, match="unknown key.*hiden"):
+        load_config(bad)
+    bad.write_text("designs = 'llllxl'\n")
+    with pytest.raises(TrainConfigError, match="llllxl"):
+        load_config(bad)
+    bad.write_text("[bc]\nsteps = 'many'\n")
+    with pytest.raises(TrainConfigError, match="steps must be a int"):
+        load_config(bad)
+    with pytest.raises(TrainConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_shipped_configs_load() -> None:
+    root = Path(__file__).resolve().parents[1] / "configs"
+    paper, cpu = load_config(root / "paper.toml"), load_config(root / "cpu.toml")
+    assert paper.iterations == 3 and paper.model.first_steps == 10000 and paper.bc.steps == 7000
+    assert len(paper.designs) == 12 and len(cpu.designs) == 12
+    assert cpu.trajopt.horizon == 20 and cpu.trajopt.execute == 10
