@@ -67,10 +67,11 @@ def test_bad_configs_name_the_problem(data: dict[str, object], message: str) -> 
         parse_config(data)
 
 
-def test_missing_config_file_is_a_clean_error(tmp_path: Path) -> None:
-    out = subprocess.run([*ROBOTD, "run", "--config", str(tmp_path / "nope.toml")],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "cannot read config" in out.stderr
+def test_missing_config_file_is_a_clean_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from robotd.cli import main
+
+    assert main(["run", "--config", str(tmp_path / "nope.toml")]) == 2
+    assert "cannot read config" in capsys.readouterr().err
 
 
 def test_robotd_run_discovers_accepts_goals_and_records(tmp_path: Path, endpoint: str) -> None:  # noqa: F811
@@ -106,7 +107,7 @@ def test_robotd_run_discovers_accepts_goals_and_records(tmp_path: Path, endpoint
         proc.kill()
     assert proc.returncode == 0, proc.stderr.read()  # type: ignore[union-attr]
     entities = read_rrd(tmp_path / rrd.name)
-    assert "/robot/joints/leg-p3/elbow/velocity_cmd" in entities
+    assert "/robot/joints/leg-p3/velocity_cmd" in entities
     texts = [v[0] for _, v in entities["/robot/events"]["TextLog:text"]]
     assert any("READY -> ACTIVE" in t for t in texts)
 

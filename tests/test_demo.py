@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from test_telemetry import read_rrd
 
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
@@ -57,7 +58,8 @@ def test_demo_table_on_the_fake_backend(tmp_path: Path) -> None:
     assert not list(tmp_path.glob("*.rrd"))
 
 
-def test_demo_refuses_an_unknown_backend(tmp_path: Path) -> None:
-    out = subprocess.run([*ROBOTD, "demo", "--backend", "warp", "--no-rerun-save"],
-                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert out.returncode == 2 and "no backend 'warp'" in out.stderr
+def test_demo_refuses_an_unknown_backend(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from robotd.cli import main
+
+    assert main(["demo", "--backend", "warp", "--no-rerun-save"]) == 2
+    assert "no backend 'warp'" in capsys.readouterr().err
