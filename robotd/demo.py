@@ -20,6 +20,7 @@ Two seams for later work:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import tempfile
 import time
@@ -83,7 +84,7 @@ class DemoRig:
 
     backend: Backend
     transports: dict[str, dict[str, Any]] | None = None
-    """uid -> transport object the emulated modules announce (None: the default numbering)."""
+    """Announced uid -> transport object its module announces (None: ``descriptors_for``'s numbering)."""
     close: Callable[[], None] = lambda: None
 
 
@@ -175,7 +176,10 @@ def run_demo(settings: DemoSettings, policy: PolicySource | None = None) -> dict
         endpoint = f"unixsock-stream/{tmp}/router.sock"
         zsettings = ZenohSettings(listen=(endpoint,))
         daemon = Daemon(DaemonSettings(robot=settings.robot, zenoh=zsettings), rig.backend, policy, telemetry)
-        descs = descriptors_for(design, settings.robot)
+        descs = [
+            dataclasses.replace(d, transport=rig.transports[d.uid]) if rig.transports and d.uid in rig.transports else d
+            for d in descriptors_for(design, settings.robot)
+        ]
         modules = EmulatedModules(descs, lambda: client_config([endpoint], lease_ms=zsettings.module_lease_ms))
         try:
             with daemon:
