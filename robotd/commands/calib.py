@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     zero.add_argument("--module", required=True, help="uid of the module to zero")
     zero.add_argument("--type", dest="module_type", help="its module type (default: from --design)")
     zero.add_argument("--node-ids", help="its node ids in joint order, e.g. 1,2,3 (default: from --design)")
-    zero.add_argument("--direction", help="per joint +1/-1, e.g. 1,-1,1 (default: the record's, else +1)")
+    zero.add_argument("--direction", help="per joint +1/-1, e.g. --direction=-1,1,1 (write = when it starts with -; default: the record's, else +1)")
     zero.add_argument("--gear", help="gear ratio, one for all joints or one per joint (default: the record's, else 1)")
     imu.add_argument("--module", help="uid of the module carrying the IMU (default: the design's root)")
     show.add_argument("--module", help="only this uid")
