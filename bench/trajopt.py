@@ -120,7 +120,7 @@ class _Dx(nn.Module):
         return self.f(x, u)
 
 
-def run_mpc_pytorch(f: ModelDynamics, cost: ResidualCost, no_slew: ResidualCost, x0: Tensor,
+def run_mpc_pytorch(f: ModelDynamics, no_slew: ResidualCost, x0: Tensor,
                     prev: Tensor, horizon: int, iterations: int, slew: float) -> tuple[Tensor, float] | None:
     try:
         from mpc import mpc as mpc_lib
@@ -145,6 +145,30 @@ def run_mpc_pytorch(f: ModelDynamics, cost: ResidualCost, no_slew: ResidualCost,
     return u.detach(), time.perf_counter() - t0
 
 
+def save_plot(path: str, history: Tensor, t_ours: float, mpc: tuple[float, float] | None) -> None:
+    """Mean cost per DDP iteration (ours) beside mpc.pytorch's final cost, and both wall times."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax1.plot(history.mean(1).numpy(), marker="o", label="ours (batched box-DDP)")
+    if mpc is not None:
+        ax1.axhline(mpc[0], color="C1", ls="--", label="mpc.pytorch, final")
+    ax1.set(xlabel="DDP iteration", ylabel="mean cost over the batch", title="cost")
+    ax1.legend()
+    names, times = ["ours"], [t_ours]
+    if mpc is not None:
+        names.append("mpc.pytorch")
+        times.append(mpc[1])
+    ax2.bar(names, times, color=["C0", "C1"][: len(names)])
+    ax2.set(ylabel="wall time [s]", title="one batched solve")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    print(f"plot written to {path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--design", default="llllll")
@@ -159,6 +183,7 @@ def main() -> None:
     ap.add_argument("--mode", default="rev", choices=["rev", "fwd", "fd"])
     ap.add_argument("--skip-mpc", action="store_true")
     ap.add_argument("--linearisation", action="store_true", help="also time the ways to linearise")
+    ap.add_argument("--plot", default="", help="write a PNG of cost per iteration and wall times here")
     ap.add_argument("--relinearize-tol", type=float, default=DDPConfig().relinearize_tol)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -196,17 +221,23 @@ def main() -> None:
     print(f"ours: mean final cost {score(ours.actions):.4f}, {t_ours:.2f} s  "
           + ", ".join(f"{k} {v:.2f}" for k, v in ours.timings.items()))
     if args.skip_mpc:
+        if args.plot:
+            save_plot(args.plot, ours.history, t_ours, None)
         print("speedup_vs_mpc_pytorch: n/a (skipped)")
         return
     no_slew = paper_cost(design, x0, goals, args.horizon, replace(cfg.cost, slew=0.0))
-    got = run_mpc_pytorch(f, cost, no_slew, x0, prev, args.horizon, args.iterations, CostConfig().slew)
+    got = run_mpc_pytorch(f, no_slew, x0, prev, args.horizon, args.iterations, CostConfig().slew)
     if got is None:
+        if args.plot:
+            save_plot(args.plot, ours.history, t_ours, None)
         print("speedup_vs_mpc_pytorch: n/a (mpc not installed)")
         return
     u_mpc, t_mpc = got
     j_ours, j_mpc = score(ours.actions), score(u_mpc.clamp(-1, 1))
     print(f"mpc.pytorch: mean final cost {j_mpc:.4f}, {t_mpc:.2f} s")
-    print(f"final cost ours / mpc.pytorch: {j_ours / j_mpc:.4f}")
+    print(f"final cost ours / mpc.pytorch: {j_ours / j_mpc:.6f}")
+    if args.plot:
+        save_plot(args.plot, ours.history, t_ours, (j_mpc, t_mpc))
     print(f"speedup_vs_mpc_pytorch: {t_mpc / t_ours:.2f}")
 
 
