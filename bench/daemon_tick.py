@@ -8,8 +8,9 @@
    apart and subtracted, and on the fake backend (whole tick).
 2. CPU share at 12 Hz for ``--seconds`` paced by ``Daemon.run`` (process
    CPU time over wall time, the telemetry worker included), physics apart.
-3. Highest sustainable tick rate: ticks back to back on the fake backend,
-   1 / p99 of the tick time.
+3. Highest sustainable tick rate: ``Daemon.run`` paced at rising rates on
+   the fake backend with telemetry on; sustained = at least 98 % of the
+   rate achieved, at most 1 % deadline misses and no telemetry drops.
 4. Discovery latency over real Zenoh (Unix socket): all modules of
    llllll declared -> READY, one leg plugged -> design applied, and a hung
    module (SIGSTOP) -> removed.
@@ -156,14 +157,34 @@ def cpu_share(policy: RunnerPolicySource, tmp: Path, seconds: float) -> dict[str
             "misses": misses, "drops": drops, "active": float(state == State.ACTIVE)}
 
 
-def max_rate(policy: RunnerPolicySource, tmp: Path, ticks: int) -> dict[str, float]:
-    daemon, modules = _open("fake", policy, tmp, "rate")
-    t0 = time.perf_counter()
-    work = [daemon.step(GOAL).work_s for _ in range(ticks)]
-    wall = time.perf_counter() - t0
-    drops = _close(daemon, modules)
-    p99 = float(np.percentile(work[10:], 99))
-    return {"rate_mean": ticks / wall, "rate_p99": 1.0 / p99, "drops": drops}
+RATES = (12, 25, 50, 100, 200, 300, 400, 600, 800)
+
+
+def max_rate(policy: RunnerPolicySource, tmp: Path, seconds: float) -> dict[str, Any]:
+    """Run ``Daemon.run`` paced at each rate; sustainable: >= 98 % of the rate, <= 1 % misses, no drops."""
+    rows = []
+    for hz in RATES:
+        daemon, modules = _open("fake", policy, tmp, f"rate{hz}")
+        assert daemon.telemetry is not None
+        timing = daemon.controller.timing
+        t0, m0, d0 = timing.ticks, timing.misses, daemon.telemetry.drops
+        stop = threading.Event()
+        feeder = threading.Timer(seconds, stop.set)
+        feeder.start()
+        start = time.perf_counter()
+        # goals in-process each tick, so staleness never zeroes the policy at high rates
+        daemon.controller.set_goal(GOAL)
+        original = daemon.step
+        daemon.step = lambda goal=None, lateness=0.0, step=original: step(GOAL, lateness)  # type: ignore[method-assign]
+        daemon.run(stop, period=1.0 / hz)
+        wall = time.perf_counter() - start
+        ticks, misses = timing.ticks - t0, timing.misses - m0
+        drops = daemon.telemetry.drops - d0
+        _close(daemon, modules)
+        ok = ticks / wall >= 0.98 * hz and misses <= 0.01 * ticks and drops == 0
+        rows.append({"hz": hz, "achieved": ticks / wall, "misses": misses, "drops": drops, "ok": ok})
+    best = max((r["hz"] for r in rows if r["ok"]), default=0)
+    return {"rows": rows, "best": best}
 
 
 HUNG = """
@@ -253,6 +274,7 @@ def main() -> None:
     p.add_argument("--ticks", type=int, default=600)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--rate-seconds", type=float, default=2.0, help="seconds per paced rate")
     p.add_argument("--plot", type=Path, default=None)
     args = p.parse_args()
     policy = RunnerPolicySource.fresh()
@@ -271,9 +293,11 @@ def main() -> None:
         print(f"12 Hz for {cpu['wall']:.1f} s: {cpu['ticks']} ticks ({cpu['rate']:.2f} Hz), CPU {cpu['cpu_pct']:.1f} % "
               f"of one core = daemon {cpu['daemon_pct']:.1f} % + physics {cpu['physics_pct']:.1f} %, "
               f"deadline misses {cpu['misses']}, telemetry drops {cpu['drops']}")
-        rate = max_rate(policy, tmp, args.ticks)
-        print(f"highest tick rate (fake backend, telemetry on): mean {rate['rate_mean']:.0f} Hz, "
-              f"1/p99 {rate['rate_p99']:.0f} Hz, telemetry drops {rate['drops']}")
+        rate = max_rate(policy, tmp, args.rate_seconds)
+        for r in rate["rows"]:
+            print(f"  paced at {r['hz']:4d} Hz: achieved {r['achieved']:7.1f} Hz, deadline misses {r['misses']:4d}, "
+                  f"telemetry drops {r['drops']:4d} -> {'sustained' if r['ok'] else 'NOT sustained'}")
+        print(f"highest sustainable tick rate (fake backend, llllll, telemetry on): {rate['best']} Hz")
         print(f"[{time.perf_counter() - t_start:.0f} s]")
         disc = discovery(policy, tmp, args.repeats)
         print(f"[{time.perf_counter() - t_start:.0f} s]")

@@ -222,9 +222,9 @@ class Daemon:
             self._publish(self._status("periodic"))
         return record
 
-    def run(self, stop: threading.Event, max_ticks: int | None = None) -> None:
-        """Tick at the policy's dt until ``stop`` is set, servicing the inbox in between."""
-        period = self.controller.policy_source.dt
+    def run(self, stop: threading.Event, max_ticks: int | None = None, period: float | None = None) -> None:
+        """Tick every ``period`` (default: the policy's dt) until ``stop`` is set, servicing the inbox in between."""
+        period = period or self.controller.policy_source.dt
         deadline = time.monotonic()
         ticks = 0
         try:
@@ -234,7 +234,8 @@ class Daemon:
                 ticks += 1
                 deadline += period
                 if time.monotonic() > deadline + period:
-                    deadline = time.monotonic()  # far behind: skip rather than rush
+                    deadline = time.monotonic()  # far behind: skip rather than rush, and count it
+                    self.controller.timing.misses += 1
                 self.service(deadline)
         except BaseException as exc:
             # A bug or an interrupt: zero the actuators before the error goes on.
