@@ -25,8 +25,11 @@ seconds per stage to ``timing.csv``/``.md``.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import shutil
 import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +43,7 @@ from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs, velocity_matching
 from policy.gnn import ModularGNN
 from policy.goals import DEFAULT_LIMITS, sample_goal_velocities
-from policy.mbrl_config import MBRLConfig, TrainConfigError, config_to_dict, load_config
+from policy.mbrl_config import MBRLConfig, TrainConfigError, TrajOptConfig, config_to_dict, load_config
 from policy.mbrl_model import fit_model
 from policy.policy_net import build_policy
 from policy.rundir import RunDir, atomic_write_text
@@ -113,26 +116,26 @@ class Loop:
                          seed=self.cfg.seed + i, progress=self.progress)
 
     def trajopt(self, i: int) -> dict[str, Any]:
-        from policy.mpc import policy_seeder, run_mpc
-
-        model, _ = load_checkpoint(self.model_path(i), kind="model")
-        model.requires_grad_(False)
-        policy = load_checkpoint(self.policy_path(i - 1), kind="policy")[0] if i > 1 else None
         rng = np.random.default_rng([self.cfg.seed, i])
         t = self.cfg.trajopt
-        scores, costs, clock = [], [], {"seed": 0.0, "plan": 0.0, "sim": 0.0}
-        for n, design in self._bar([(n, Design.from_name(n)) for n in self.names], f"trajopt {i}"):
+        tasks = []
+        for n in self.names:
             goals = sample_goal_velocities(rng, t.runs_per_design)
-            starts = self._starts(i, n, rng)
-            seeder = policy_seeder(policy, model, design, t.horizon) if policy is not None else None
-            res = run_mpc(design, goals, _planner(model, design, t.horizon), t, seeder, starts,
-                          seed=int(rng.integers(2**31)))
-            save_trajdata(res.data, self.traj_path(i, n))
-            scores += _run_scores(res.data)
-            costs += res.plan_cost
-            clock = {k: clock[k] + res.seconds[k] for k in clock}
-        return {"mpc_metric": float(np.mean(scores)), "plan_cost": float(np.mean(costs)),
-                "runs": len(scores), **{f"seconds_{k}": v for k, v in clock.items()}}
+            tasks.append(_TrajTask(n, goals, self._starts(i, n, rng), int(rng.integers(2**31)), t,
+                                   self.model_path(i), self.policy_path(i - 1) if i > 1 else None,
+                                   self.traj_path(i, n)))
+        workers = default_workers(t.workers)
+        if workers <= 1:
+            outs = [_trajopt_design(task) for task in self._bar(tasks, f"trajopt {i}")]
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                outs = list(self._bar(list(pool.map(_trajopt_design, tasks)), f"trajopt {i}"))
+        scores = [v for o in outs for v in o["scores"]]
+        clock = {k: sum(o["seconds"][k] for o in outs) for k in ("seed", "plan", "sim")}
+        return {"mpc_metric": float(np.mean(scores)), "plan_cost": float(np.mean([o["cost"] for o in outs])),
+                "runs": len(scores), **{f"seconds_{k}": v for k, v in clock.items()},
+                **{f"mpc_metric_{o['design']}": float(np.mean(o["scores"])) for o in outs}}
 
     def _starts(self, i: int, name: str, rng: np.random.Generator) -> np.ndarray | None:
         from policy.mpc import resample_starts
@@ -182,10 +185,43 @@ class Loop:
         return tqdm(items, desc=desc, unit="design", disable=not self.progress)
 
 
-def _planner(model: torch.nn.Module, design: Design, horizon: int) -> Any:
+@dataclass(frozen=True)
+class _TrajTask:
+    """One design's MPC runs of one iteration (picklable for worker processes)."""
+
+    design: str
+    goals: np.ndarray
+    starts: np.ndarray | None
+    seed: int
+    cfg: TrajOptConfig
+    model: Path
+    policy: Path | None
+    out: Path
+
+
+def _trajopt_design(task: _TrajTask) -> dict[str, Any]:
+    from policy.mpc import policy_seeder, run_mpc
+
+    if task.cfg.workers > 1:
+        torch.set_num_threads(1)
+    model, _ = load_checkpoint(task.model, kind="model")
+    model.requires_grad_(False)
+    design = Design.from_name(task.design)
+    seeder = None
+    if task.policy is not None:
+        policy = load_checkpoint(task.policy, kind="policy")[0]
+        seeder = policy_seeder(policy, model, design, task.cfg.horizon)
+    res = run_mpc(design, task.goals, _planner(model, design, task.cfg), task.cfg, seeder, task.starts,
+                  seed=task.seed)
+    save_trajdata(res.data, task.out)
+    return {"design": task.design, "scores": _run_scores(res.data), "cost": float(np.mean(res.plan_cost)),
+            "seconds": res.seconds}
+
+
+def _planner(model: torch.nn.Module, design: Design, t: TrajOptConfig) -> Any:
     from policy.mpc import ddp_planner
 
-    return ddp_planner(model, design, horizon)
+    return ddp_planner(model, design, t.horizon, DEFAULT_LIMITS.dt, t.gait_amplitude)
 
 
 def _run_scores(data: TrajData) -> list[float]:

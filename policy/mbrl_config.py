@@ -120,8 +120,10 @@ class TrajOptConfig:
     """From iteration 2 on: fraction of runs starting from an earlier TrajOpt state."""
     start_joint_noise: float = 0.15
     """Std of the joint-angle noise added to resampled start states [rad]."""
-    workers: int = 0
-    """Worker processes for the simulations and solves (0: all cores)."""
+    gait_amplitude: float = 0.0
+    """Amplitude of the optional alternating-tripod cost term [rad] (0: off; the paper's value 0.65)."""
+    workers: int = 1
+    """Processes planning designs in parallel (each with one torch thread when more than one)."""
 
 
 @dataclass(frozen=True)

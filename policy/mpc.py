@@ -172,7 +172,8 @@ def _step_all(envs: list, u: np.ndarray, t: int, states: np.ndarray, actions: np
         valid[b, t] = alive[b]
 
 
-def ddp_planner(model: torch.nn.Module, design: Design, horizon: int = 20, dt: float = 1.0 / 12.0) -> PlanFn:
+def ddp_planner(model: torch.nn.Module, design: Design, horizon: int = 20, dt: float = 1.0 / 12.0,
+                gait_amplitude: float = 0.0) -> PlanFn:
     """Box-DDP on the model's mean with the paper's cost, as a :data:`PlanFn` for ``design``."""
     from policy.cost import CostConfig, paper_cost
     from policy.ddp import DDPConfig, solve
@@ -181,7 +182,7 @@ def ddp_planner(model: torch.nn.Module, design: Design, horizon: int = 20, dt: f
     dyn = ModelDynamics(model, design)  # type: ignore[arg-type]
     aug = PreviousControl(dyn, dyn.state_dim)
     mask = design_angle_mask(design, design.num_joints)
-    cost_cfg = CostConfig(dt=dt)
+    cost_cfg = CostConfig(dt=dt, gait_amplitude=gait_amplitude)
 
     def plan(x0: Tensor, goals: Tensor, seeds: Tensor, u_prev: Tensor, iterations: int, t0: Tensor
              ) -> tuple[Tensor, Tensor]:

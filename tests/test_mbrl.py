@@ -46,6 +46,7 @@ runs_per_design = 3
 replans = 2
 iters_first = 2
 iters_after = 1
+workers = 2
 
 [bc]
 hidden = 32
