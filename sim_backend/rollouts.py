@@ -170,7 +170,10 @@ def collect(
 ) -> list[Path]:
     """Collect ``rollouts_per_joint x num_joints`` random rollouts per design; return the files written.
 
-    ``workers``: processes (default all cores; 1 runs in this process).
+    ``workers``: processes (default all cores; 1 runs in this process). Workers are
+    spawned (not forked, so a caller holding threads, e.g. torch's, is safe); a
+    script that calls this with more than one worker needs the usual
+    ``if __name__ == "__main__":`` guard.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
