@@ -157,6 +157,13 @@ def cpu_share(policy: RunnerPolicySource, tmp: Path, seconds: float) -> dict[str
             "misses": misses, "drops": drops, "active": float(state == State.ACTIVE)}
 
 
+def _with_goal(step: Any) -> Any:
+    def stepped(goal: Goal | None = None, lateness: float = 0.0) -> TickRecord:
+        return step(GOAL, lateness)  # type: ignore[no-any-return]
+
+    return stepped
+
+
 RATES = (12, 25, 50, 100, 200, 300, 400, 600, 800)
 
 
@@ -174,8 +181,7 @@ def max_rate(policy: RunnerPolicySource, tmp: Path, seconds: float) -> dict[str,
         start = time.perf_counter()
         # goals in-process each tick, so staleness never zeroes the policy at high rates
         daemon.controller.set_goal(GOAL)
-        original = daemon.step
-        daemon.step = lambda goal=None, lateness=0.0, step=original: step(GOAL, lateness)  # type: ignore[method-assign]
+        daemon.step = _with_goal(daemon.step)  # type: ignore[method-assign]
         daemon.run(stop, period=1.0 / hz)
         wall = time.perf_counter() - start
         ticks, misses = timing.ticks - t0, timing.misses - m0
