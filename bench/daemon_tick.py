@@ -263,7 +263,8 @@ def plot(path: Path, lat: dict[str, Any]) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name in ("sim", "fake"):
-        ax.hist(lat[name]["samples"], bins=60, alpha=0.6, label=f"{name} backend (physics apart)")
+        ax.hist(lat[name]["samples"], bins=60, alpha=0.6,
+                label=f"{name} backend" + (" (physics apart)" if name == "sim" else " (whole tick)"))
     ax.axvline(2.0, color="k", ls="--", label="2 ms target (p99)")
     ax.set_xlabel("daemon work per tick [ms]")
     ax.set_ylabel("ticks")

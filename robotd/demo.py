@@ -89,7 +89,8 @@ class DemoRig:
 
 
 def _sim_rig(design: Design, settings: DemoSettings) -> DemoRig:
-    return DemoRig(create_backend("sim", {"realtime": settings.realtime}))
+    # Lock-step: with --realtime the demo's loop paces the ticks, so the tick time stays the daemon's own.
+    return DemoRig(create_backend("sim", {"realtime": False}))
 
 
 def _fake_rig(design: Design, settings: DemoSettings) -> DemoRig:
