@@ -174,23 +174,20 @@ def _step_all(envs: list, u: np.ndarray, t: int, states: np.ndarray, actions: np
 
 def ddp_planner(model: torch.nn.Module, design: Design, horizon: int = 20, dt: float = 1.0 / 12.0,
                 gait_amplitude: float = 0.0) -> PlanFn:
-    """Box-DDP on the model's mean with the paper's cost, as a :data:`PlanFn` for ``design``."""
-    from policy.cost import CostConfig, paper_cost
-    from policy.ddp import DDPConfig, solve
-    from policy.linearize import ModelDynamics, PreviousControl, design_angle_mask
+    """Box-DDP on the model's mean with the paper's cost (:func:`policy.cost.plan`) as a :data:`PlanFn`."""
+    from policy.cost import CostConfig, PlanConfig
+    from policy.cost import plan as solve_plan
+    from policy.ddp import DDPConfig
 
-    dyn = ModelDynamics(model, design)  # type: ignore[arg-type]
-    aug = PreviousControl(dyn, dyn.state_dim)
-    mask = design_angle_mask(design, design.num_joints)
     cost_cfg = CostConfig(dt=dt, gait_amplitude=gait_amplitude)
+    configs: dict[int, PlanConfig] = {}
 
     def plan(x0: Tensor, goals: Tensor, seeds: Tensor, u_prev: Tensor, iterations: int, t0: Tensor
              ) -> tuple[Tensor, Tensor]:
-        cost = paper_cost(design, x0, goals, horizon, cost_cfg, t0)
-        z0 = torch.cat([x0, u_prev.to(x0.dtype)], -1)
-        res = solve(aug, cost, z0, seeds.to(x0.dtype), DDPConfig(iterations=iterations),  # type: ignore[arg-type]
-                    linearizer=aug.jacobians, angle_mask=mask)
-        return res.u, res.cost
+        cfg = configs.setdefault(iterations, PlanConfig(horizon=horizon, ddp=DDPConfig(iterations=iterations),
+                                                        cost=cost_cfg))
+        res = solve_plan(model, design, x0, goals, seeds, cfg, prev_actions=u_prev, t0=t0)  # type: ignore[arg-type]
+        return res.actions, res.cost
 
     return plan
 
