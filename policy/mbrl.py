@@ -113,7 +113,7 @@ class Loop:
         earlier = [{n: load_trajdata(self.traj_path(k, n)) for n in self.names} for k in range(1, i)]
         previous = self.model_path(i - 1) if i > 1 else None
         return fit_model(self.cfg, self.run.path / "data" / "random", earlier, previous, self.model_path(i),
-                         seed=self.cfg.seed + i, progress=self.progress)
+                         seed=self.cfg.seed, progress=self.progress)
 
     def trajopt(self, i: int) -> dict[str, Any]:
         rng = np.random.default_rng([self.cfg.seed, i])
