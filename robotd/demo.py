@@ -13,18 +13,21 @@ Two seams for later work:
 - :func:`create_demo_rig` is the one place a backend is created from its
   name (``sim``, ``fake``; a ``can`` entry can be added to
   :data:`RIGS`);
-- :class:`GoalSource` is where goals come from: :class:`ScriptedGoals`
-  here; an external source (a gamepad publishing over Zenoh) returns None
-  and the daemon uses the goals it receives on ``robotd/<robot>/goal``.
+- :func:`_goal_source` picks where goals come from: :class:`ScriptedGoals`
+  (the default), or :class:`ExternalGoals` with ``gamepad``: teleop runs in
+  a thread (a pad, or a recorded event file replayed), publishes over
+  Zenoh, and the daemon uses the goals it receives on
+  ``robotd/<robot>/goal``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -45,7 +48,9 @@ from robotd.policy_source import PolicySource, load_policy_source
 from robotd.telemetry import Telemetry, TelemetrySettings
 from robotd.zenoh_config import ZenohSettings, client_config
 
-__all__ = ["DemoSettings", "DemoRig", "RIGS", "create_demo_rig", "GoalSource", "ScriptedGoals", "run_demo"]
+__all__ = [
+    "DemoSettings", "DemoRig", "RIGS", "create_demo_rig", "GoalSource", "ScriptedGoals", "ExternalGoals", "run_demo",
+]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +81,14 @@ class DemoSettings:
     robot: str = "demo"
     discovery_timeout: float = 10.0
     """Wall-clock seconds to wait for the design to be discovered."""
+    gamepad: bool = False
+    """Goals from a gamepad (``robotd teleop`` in a thread) over Zenoh instead of the script; paced."""
+    gamepad_device: str | None = None
+    """evdev device of the pad (None: the first gamepad found)."""
+    gamepad_events: Path | None = None
+    """Replay this recorded event file (``robotd teleop --record``) instead of a device."""
+    gamepad_seconds: float = 30.0
+    """How long a gamepad run lasts [s]."""
 
 
 @dataclass
@@ -161,6 +174,51 @@ class ScriptedGoals:
         return self._tick + 1 >= self.total
 
 
+class ExternalGoals:
+    """No scripted goals: the daemon drives from what arrives on ``robotd/<robot>/goal`` (a gamepad)."""
+
+    settle = 0
+
+    def __init__(self, total: int) -> None:
+        self.total = total
+        self._tick = 0
+
+    def segment(self, tick: int) -> int | None:
+        return None
+
+    def goal(self, tick: int, state: State) -> Goal | None:
+        self._tick = tick
+        return None
+
+    @property
+    def finished(self) -> bool:
+        return self._tick + 1 >= self.total
+
+
+def _goal_source(settings: DemoSettings, policy: PolicySource) -> tuple[ScriptedGoals | ExternalGoals, np.ndarray]:
+    """Where this run's goals come from: the script, or Zenoh goals from a gamepad."""
+    dt = policy.dt
+    if settings.gamepad:
+        return ExternalGoals(round(settings.gamepad_seconds / dt)), np.zeros((0, 3))
+    velocities = test_goal_velocities(policy.limits, settings.fraction)
+    ticks = max(11, round(settings.segment_seconds / dt))
+    return ScriptedGoals(velocities, ticks, round(settings.settle_seconds / dt)), velocities
+
+
+@contextlib.contextmanager
+def _gamepad(settings: DemoSettings, endpoint: str, policy: PolicySource) -> Iterator[None]:
+    """Run teleop beside the daemon for a gamepad demo (nothing otherwise)."""
+    if not settings.gamepad:
+        yield
+        return
+    from robotd.teleop import TeleopConfig, TeleopThread
+
+    config = TeleopConfig(robot=settings.robot, connect=(endpoint,), device=settings.gamepad_device,
+                          limits=policy.limits, events=settings.gamepad_events, source="demo-gamepad")
+    with TeleopThread(config):
+        yield
+
+
 def run_demo(settings: DemoSettings, policy: PolicySource | None = None) -> dict[str, Any]:
     """Run the demo; return the summary (also what ``--json`` prints)."""
     design = Design.parse(settings.design)
@@ -168,9 +226,9 @@ def run_demo(settings: DemoSettings, policy: PolicySource | None = None) -> dict
         raise ConfigError(f"robotd demo has no backend {settings.backend!r}; choose one of {', '.join(sorted(RIGS))}")
     policy = policy or load_policy_source(settings.policy)
     dt = policy.dt
-    velocities = test_goal_velocities(policy.limits, settings.fraction)
-    goals = ScriptedGoals(velocities, max(11, round(settings.segment_seconds / dt)),
-                          round(settings.settle_seconds / dt))
+    if settings.gamepad:
+        settings = dataclasses.replace(settings, realtime=True)  # a person on a pad runs on the wall clock
+    goals, velocities = _goal_source(settings, policy)
     rig = create_demo_rig(settings.backend, design, settings)
     telemetry = Telemetry(settings.telemetry) if settings.telemetry.enabled else None
     with tempfile.TemporaryDirectory(prefix="robotd-demo-") as tmp:
@@ -186,7 +244,8 @@ def run_demo(settings: DemoSettings, policy: PolicySource | None = None) -> dict
             with daemon:
                 modules.start()
                 _await(daemon, lambda: _label(daemon) == design.label(), settings.discovery_timeout)
-                log_ = _drive(daemon, modules, goals, settings)
+                with _gamepad(settings, endpoint, policy):
+                    log_ = _drive(daemon, modules, goals, settings)
         finally:
             modules.close()
             rig.close()
@@ -203,7 +262,8 @@ def _await(daemon: Daemon, done: Callable[[], bool], timeout: float) -> None:
         daemon.service(time.monotonic() + 0.01)
 
 
-def _drive(daemon: Daemon, modules: EmulatedModules, goals: ScriptedGoals, s: DemoSettings) -> SegmentLog:
+def _drive(daemon: Daemon, modules: EmulatedModules, goals: ScriptedGoals | ExternalGoals,
+           s: DemoSettings) -> SegmentLog:
     log_ = SegmentLog()
     unplug_at = goals.settle + goals.total // 2 if s.hotplug else -1
     period = daemon.controller.policy_source.dt

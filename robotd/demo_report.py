@@ -19,7 +19,7 @@ from robotd.control import State, TickRecord
 
 if TYPE_CHECKING:
     from robotd.daemon import Daemon
-    from robotd.demo import DemoSettings, ScriptedGoals
+    from robotd.demo import DemoSettings, ExternalGoals, ScriptedGoals
     from robotd.policy_source import PolicySource
 
 __all__ = ["SegmentLog", "summarise", "format_table"]
@@ -65,7 +65,7 @@ def _segment(log: SegmentLog, k: int, goal: np.ndarray, dt: float) -> dict[str, 
 
 def summarise(
     log: SegmentLog,
-    goals: ScriptedGoals,
+    goals: ScriptedGoals | ExternalGoals,
     velocities: np.ndarray,
     dt: float,
     daemon: Daemon,
@@ -82,6 +82,7 @@ def summarise(
         "design": settings.design,
         "designs": designs,
         "backend": settings.backend,
+        "goals": "gamepad" if settings.gamepad else "scripted",
         "policy": policy.description,
         "dt": dt,
         "ticks": log.ticks,

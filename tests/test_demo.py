@@ -63,3 +63,18 @@ def test_demo_refuses_an_unknown_backend(tmp_path: Path, capsys: pytest.CaptureF
 
     assert main(["demo", "--backend", "warp", "--no-rerun-save"]) == 2
     assert "no backend 'warp'" in capsys.readouterr().err
+
+
+def test_gamepad_demo_replays_a_recorded_pad_through_teleop_and_zenoh(tmp_path: Path) -> None:
+    from test_teleop_replay import drive_script, write_script
+
+    from robotd.demo import DemoSettings, run_demo
+    from robotd.telemetry import TelemetrySettings
+
+    events = write_script(tmp_path / "pad.jsonl", drive_script())  # deadman + stick forward for 0.5 s, release
+    summary = run_demo(DemoSettings(design="lnllnl", backend="fake", gamepad=True, gamepad_events=events,
+                                    gamepad_seconds=1.5, telemetry=TelemetrySettings()))
+    assert summary["goals"] == "gamepad" and summary["segments"] == []
+    messages = [e["message"] for e in summary["events"]]
+    assert any("READY -> ACTIVE" in m for m in messages), messages
+    assert summary["timing"]["ticks"] == 18  # 1.5 s at 12 Hz, paced

@@ -24,18 +24,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-rerun-save", action="store_true", help="do not write a recording")
     p.add_argument("--rerun-connect", metavar="URL", help="stream to a viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     p.add_argument("--rerun-serve", action="store_true", help="serve the recording over gRPC")
-    p.add_argument("--gamepad", action="store_true", help="goals from `robotd teleop` over Zenoh (not available yet)")
+    p.add_argument("--gamepad", action="store_true",
+                   help="drive from a gamepad (teleop runs beside the daemon, goals over Zenoh; paced)")
+    p.add_argument("--gamepad-device", metavar="PATH", help="evdev device of the pad (default: the first gamepad)")
+    p.add_argument("--gamepad-events", type=Path, metavar="FILE",
+                   help="replay a recorded event file (robotd teleop --record) instead of a device")
+    p.add_argument("--gamepad-seconds", type=float, default=30.0, help="length of a gamepad run (default 30 s)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     from robotd.demo import DemoSettings, run_demo
     from robotd.demo_report import format_table
-    from robotd.errors import ConfigError
     from robotd.telemetry import TelemetrySettings
 
-    if args.gamepad:
-        raise ConfigError("--gamepad is not wired into the demo yet; run `robotd run` with `robotd teleop`")
     telemetry = TelemetrySettings(
         save=None if args.no_rerun_save else args.rerun_save, connect=args.rerun_connect, serve=args.rerun_serve
     )
@@ -43,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
         design=args.design, backend=args.backend, segment_seconds=args.segment_seconds,
         settle_seconds=args.settle_seconds, hotplug=args.hotplug, hotplug_port=args.hotplug_port,
         realtime=args.realtime, policy=args.policy, telemetry=telemetry,
+        gamepad=args.gamepad or args.gamepad_events is not None, gamepad_device=args.gamepad_device,
+        gamepad_events=args.gamepad_events, gamepad_seconds=args.gamepad_seconds,
     )
     summary = run_demo(settings)
     if args.json:
