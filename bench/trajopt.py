@@ -180,6 +180,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core box)")
     ap.add_argument("--chunk", type=int, default=8)
     ap.add_argument("--bf16", action="store_true", help="linearise with bfloat16 matrix products")
+    ap.add_argument("--also-bf16", action="store_true", help="also time a solve with bfloat16 Jacobians")
     ap.add_argument("--mode", default="rev", choices=["rev", "fwd", "fd"])
     ap.add_argument("--skip-mpc", action="store_true")
     ap.add_argument("--linearisation", action="store_true", help="also time the ways to linearise")
@@ -202,13 +203,10 @@ def main() -> None:
         few = min(8, args.batch)
         z = rollout(f, x0[:few], torch.zeros(args.horizon, few, f.action_dim))[:-1].reshape(-1, f.state_dim)
         time_linearisation(f, z, 0.5 * torch.ones(z.shape[0], f.action_dim))
-    cfg = PlanConfig(horizon=args.horizon, ddp=DDPConfig(iterations=args.iterations, relinearize_tol=args.relinearize_tol), linearize=args.mode,
-                     chunk=args.chunk, low_precision=args.bf16)
+    ddp = DDPConfig(iterations=args.iterations, relinearize_tol=args.relinearize_tol)
+    cfg = PlanConfig(horizon=args.horizon, ddp=ddp, linearize=args.mode, chunk=args.chunk, low_precision=args.bf16)
     warm = PlanConfig(horizon=args.horizon, ddp=DDPConfig(iterations=1))
     plan(model, design, x0[:2], goals[:2], config=warm)  # first-call set-up, not timed
-    t0 = time.perf_counter()
-    ours = plan(model, design, x0, goals, config=cfg)
-    t_ours = time.perf_counter() - t0
     cost = paper_cost(design, x0, goals, args.horizon, cfg.cost)
     dyn = PreviousControl(f, f.state_dim)
     z0 = torch.cat([x0, prev], -1)
@@ -216,28 +214,37 @@ def main() -> None:
     def score(u: Tensor) -> float:
         return float(cost.value(rollout(dyn, z0, u), u).mean())
 
-    seed_cost = score(torch.zeros(args.horizon, args.batch, f.action_dim))
-    print(f"seed (zeros) mean cost {seed_cost:.4f}")
-    print(f"ours: mean final cost {score(ours.actions):.4f}, {t_ours:.2f} s  "
-          + ", ".join(f"{k} {v:.2f}" for k, v in ours.timings.items()))
+    def ours_with(config: PlanConfig, label: str) -> tuple[Tensor, float, float]:
+        t0 = time.perf_counter()
+        res = plan(model, design, x0, goals, config=config)
+        wall = time.perf_counter() - t0
+        print(f"{label}: mean final cost {score(res.actions):.4f}, {wall:.2f} s  "
+              + ", ".join(f"{k} {v:.2f}" for k, v in res.timings.items()))
+        return res.history, wall, score(res.actions)
+
+    print(f"seed (zeros) mean cost {score(torch.zeros(args.horizon, args.batch, f.action_dim)):.4f}")
+    history, t_ours, j_ours = ours_with(cfg, "ours")
+    extra = ours_with(replace(cfg, low_precision=True), "ours, bfloat16 Jacobians") if args.also_bf16 else None
     if args.skip_mpc:
         if args.plot:
-            save_plot(args.plot, ours.history, t_ours, None)
+            save_plot(args.plot, history, t_ours, None)
         print("speedup_vs_mpc_pytorch: n/a (skipped)")
         return
     no_slew = paper_cost(design, x0, goals, args.horizon, replace(cfg.cost, slew=0.0))
     got = run_mpc_pytorch(f, no_slew, x0, prev, args.horizon, args.iterations, CostConfig().slew)
     if got is None:
         if args.plot:
-            save_plot(args.plot, ours.history, t_ours, None)
+            save_plot(args.plot, history, t_ours, None)
         print("speedup_vs_mpc_pytorch: n/a (mpc not installed)")
         return
     u_mpc, t_mpc = got
-    j_ours, j_mpc = score(ours.actions), score(u_mpc.clamp(-1, 1))
+    j_mpc = score(u_mpc.clamp(-1, 1))
     print(f"mpc.pytorch: mean final cost {j_mpc:.4f}, {t_mpc:.2f} s")
+    if extra is not None:
+        print(f"bfloat16 Jacobians: final cost / mpc.pytorch {extra[2] / j_mpc:.6f}, speedup {t_mpc / extra[1]:.2f}")
     print(f"final cost ours / mpc.pytorch: {j_ours / j_mpc:.6f}")
     if args.plot:
-        save_plot(args.plot, ours.history, t_ours, (j_mpc, t_mpc))
+        save_plot(args.plot, history, t_ours, (j_mpc, t_mpc))
     print(f"speedup_vs_mpc_pytorch: {t_mpc / t_ours:.2f}")
 
 
