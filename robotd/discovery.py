@@ -76,6 +76,8 @@ class Discovery:
         """Accepted modules by uid (some may wait for their parent)."""
         self.joined_at: dict[str, float] = {}
         """When each present token appeared (monotonic) [s]."""
+        self._blocked: dict[str, Descriptor] = {}
+        """Valid modules refused because their port (or the root) was taken; retried when a module leaves."""
         self._pending: dict[str, bool] = {}
         """uid -> has a reply been handled, for queries in flight."""
         self._prefix = token_key(robot, "")
@@ -121,10 +123,12 @@ class Discovery:
         if not change.joined:
             self.joined_at.pop(uid, None)
             self._pending.pop(uid, None)
+            self._blocked.pop(uid, None)
             gone = self.modules.pop(uid, None)
             if gone is None:
                 return []
-            return [Event("module_left", f"module {uid} ({gone.type}) left", "WARN", {"uid": uid})]
+            left = Event("module_left", f"module {uid} ({gone.type}) left", "WARN", {"uid": uid})
+            return [left, *self._retry_blocked()]
         self.joined_at[uid] = change.at
         if uid not in self._pending:
             self._pending[uid] = False
@@ -163,11 +167,24 @@ class Discovery:
             return [_reject(reply.uid, str(exc), field=exc.field)]
         problem = self._check(reply.uid, desc)
         if problem:
+            if desc.uid == reply.uid and desc.robot == self.robot and "taken" in problem:
+                self._blocked[desc.uid] = desc  # e.g. plugged in before the old module's lease ran out
             return [_reject(reply.uid, problem)]
+        return [self._admit(desc)]
+
+    def _retry_blocked(self) -> list[Event]:
+        events = []
+        for uid, desc in list(self._blocked.items()):
+            if self._check(uid, desc) is None:
+                del self._blocked[uid]
+                events.append(self._admit(desc))
+        return events
+
+    def _admit(self, desc: Descriptor) -> Event:
         self.modules[desc.uid] = desc
         where = f"port {desc.port} of {desc.parent}" if desc.parent else "root"
-        return [Event("module_joined", f"module {desc.uid} ({desc.type}) joined on {where}", "INFO",
-                      {"uid": desc.uid, "type": desc.type, "parent": desc.parent, "port": desc.port})]
+        return Event("module_joined", f"module {desc.uid} ({desc.type}) joined on {where}", "INFO",
+                     {"uid": desc.uid, "type": desc.type, "parent": desc.parent, "port": desc.port})
 
     def _done(self, done: QueryDone) -> list[Event]:
         answered = self._pending.pop(done.uid, None)
@@ -184,7 +201,7 @@ class Discovery:
             return f"descriptor is for robot {desc.robot!r}, this daemon drives {self.robot!r}"
         for other in self.modules.values():
             if desc.parent is None and other.parent is None:
-                return f"a second root module: {other.uid!r} is already the {other.type}"
+                return f"a second root module: the root is already taken by {other.uid!r} ({other.type})"
             if desc.parent is not None and (other.parent, other.port) == (desc.parent, desc.port):
                 return f"port {desc.port} of {desc.parent!r} is already taken by {other.uid!r}"
         connected = _reachable([*self.modules.values(), desc])

@@ -273,3 +273,19 @@ def test_limbs_wait_for_their_body(endpoint: str, policy: RunnerPolicySource) ->
         modules.plug("body")  # the limbs were there all along: they join as soon as the body does
         serve_until(daemon, lambda: daemon.state == State.READY and label(daemon) == "lnwwnl", 3.0, "design back")
         assert not [e for e in daemon.events if e.kind == "module_rejected"]
+
+
+def test_module_swapped_onto_a_taken_port_joins_once_the_old_one_leaves(
+    endpoint: str, policy: RunnerPolicySource
+) -> None:
+    daemon, _ = make_daemon(endpoint, policy)
+    with daemon, modules_for("lnllll", endpoint) as modules:
+        serve_until(daemon, lambda: label(daemon) == "lnllll", 5.0, "design")
+        with zenoh.open(client_config([endpoint])) as session:
+            # a wheel plugged into port 1 while the old leg still holds it (its lease has not run out)
+            agent = ModuleAgent(session, Descriptor("wheel-new", "wheel", ROBOT, "body", 1))
+            serve_until(daemon, lambda: any(e.kind == "module_rejected" for e in daemon.events), 3.0, "rejection")
+            assert label(daemon) == "lnllll"
+            modules.unplug("leg-p1")
+            serve_until(daemon, lambda: label(daemon) == "wnllll", 3.0, "the waiting wheel to join")
+            agent.stop()
