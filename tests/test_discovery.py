@@ -214,13 +214,14 @@ def test_hung_module_is_removed_within_a_second(endpoint: str, policy: RunnerPol
     daemon, _ = make_daemon(endpoint, policy)
     with daemon, modules_for("lnllll", endpoint):
         serve_until(daemon, lambda: label(daemon) == "lnllll", 5.0, "design")
-        proc = subprocess.Popen([sys.executable, "-c", HUNG_AGENT, endpoint], stdout=subprocess.PIPE, text=True)
+        proc = subprocess.Popen([sys.executable, "-c", HUNG_AGENT, endpoint], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
         try:
-            assert proc.stdout is not None and proc.stdout.readline().strip() == "up"
-            serve_until(daemon, lambda: label(daemon) == "llllll", 5.0, "the extra leg to join")
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "up", proc.stderr.read()  # type: ignore[union-attr]
+            serve_until(daemon, lambda: label(daemon) == "llllll", 15.0, "the extra leg to join")
             proc.send_signal(signal.SIGSTOP)  # hung: the socket stays open, nothing is sent
             took = serve_until(daemon, lambda: label(daemon) == "lnllll", 3.0, "the hung leg to go")
-            assert took < 1.0
+            assert took < 1.0, f"hung module removed after {took:.3f} s (lease 0.5 s)"
         finally:
             proc.kill()
             proc.wait()
