@@ -48,7 +48,7 @@ def train_one(arch: str, cfg: GNNConfig, train: dict[str, Rollouts], val: dict[s
               tc: TrainConfig) -> dict[str, Any]:
     torch.manual_seed(tc.seed)
     names = sorted(train)
-    model = DynamicsModel(CAT, build_core(arch, CAT, names, cfg))
+    model = DynamicsModel(CAT, build_core(arch, CAT, names, cfg), normalise=tc.normalise)
     trainer = ModelTrainer(model, train, val, replace(tc, designs_start=len(names)))
     trainer.fit_normalisation()
     start = time.perf_counter()
