@@ -33,6 +33,10 @@ __all__ = [
     "DEFAULT_CATALOG",
     "UnknownModuleType",
     "BASE_STATE_FIELDS",
+    "PORT_HEIGHT",
+    "STANCE_HEIGHT",
+    "stance_shoulder",
+    "wheel_ride_height",
 ]
 
 
@@ -190,6 +194,10 @@ class ModuleType:
         raise KeyError(f"module type {self.name!r} has no joint {name!r}")
 
 
+PORT_HEIGHT = 0.0095
+"""Height of the body's ports above the chassis origin [m]."""
+
+
 def _hexagon_ports(radius: float, height: float) -> tuple[Port, ...]:
     ports = []
     for k in range(1, 7):
@@ -203,7 +211,7 @@ BODY = ModuleType(
     name="body",
     letter="b",
     mass=3.4,
-    ports=_hexagon_ports(0.176, 0.0095),
+    ports=_hexagon_ports(0.176, PORT_HEIGHT),
     floating_base=True,
     has_imu=True,
     geometry=MappingProxyType(
@@ -219,6 +227,62 @@ BODY = ModuleType(
     friction=MappingProxyType({"chassis": 1.2}),
 )
 
+_WHEEL_GEOMETRY: Mapping[str, float] = MappingProxyType(
+    {
+        # The steer axis sits on the port; a bracket carries the drive
+        # axle outward and down, so the body rides at arm_down + radius - port height.
+        "arm_out": 0.06,
+        "arm_down": 0.1345,
+        "radius": 0.105,
+        "width": 0.0254,
+        "wheel_mass": 0.498,
+        # Wheels of neighbouring modules are not collision-checked against each
+        # other (0.0): adjacent ports are 0.176 m apart but a wheel is 0.21 m
+        # across, so modelled wheels would clash once steered toward each other by
+        # more than ~14 degrees, while the real modules' wheels clear each other.
+        # A modelling simplification: they still collide with the body, the
+        # ground and modules without this flag.
+        "collide_with_other_modules": 0.0,
+    }
+)
+
+_LEG_GEOMETRY: Mapping[str, float] = MappingProxyType(
+    {"link1": 0.275, "link2": 0.275, "link_radius": 0.02, "link_mass": 0.15, "foot_radius": 0.02}
+)
+
+_LEG_ELBOW_NOMINAL = math.pi / 2
+
+
+def wheel_ride_height(geometry: Mapping[str, float], port_height: float = PORT_HEIGHT) -> float:
+    """Height of the chassis origin above flat ground when a wheel stands on it [m]."""
+    return geometry["arm_down"] + geometry["radius"] - port_height
+
+
+def stance_shoulder(
+    geometry: Mapping[str, float], ride_height: float, elbow: float, port_height: float = PORT_HEIGHT
+) -> float:
+    """Shoulder angle [rad] at which a leg holds the chassis origin at ``ride_height``.
+
+    Leg kinematics (``sim_backend.urdf``): link 1 leaves the port outward and
+    positive shoulder s lifts it; link 2 hangs at ``elbow`` e below link 1, so
+    its pitch below the horizontal is e - s. The foot sphere touches the ground when
+    ``port_height + l1 sin(s) - l2 sin(e - s) - foot_radius = -ride_height``, i.e.
+    ``A cos(s) - B sin(s) = ride_height + port_height - foot_radius`` with
+    ``A = l2 sin(e)``, ``B = l2 cos(e) + l1``; so ``s = acos(rhs / R) - atan2(B, A)``,
+    ``R = hypot(A, B)``. A larger s raises the foot, which lowers the body.
+    """
+    l1, l2, foot = geometry["link1"], geometry["link2"], geometry["foot_radius"]
+    a, b = l2 * math.sin(elbow), l2 * math.cos(elbow) + l1
+    rhs = ride_height + port_height - foot
+    r = math.hypot(a, b)
+    if not -r <= rhs <= r:
+        raise ValueError(f"a leg cannot hold the body at {ride_height} m; its reach is {r:.3f} m")
+    return math.acos(rhs / r) - math.atan2(b, a)
+
+
+STANCE_HEIGHT = wheel_ride_height(_WHEEL_GEOMETRY)
+"""Nominal height of the chassis origin [m] (0.23): wheels set it, legs stand to match."""
+
 LEG = ModuleType(
     name="leg",
     letter="l",
@@ -226,12 +290,16 @@ LEG = ModuleType(
     ports=(Port(1, (0.0, 0.0, 0.0), 0.0),),
     joints=(
         Joint("base", ACTUATORS["X8-9"], math.pi / 6, 5 * math.pi / 6, nominal=math.pi / 2),
-        Joint("shoulder", ACTUATORS["X8-16"], -math.pi / 4, math.pi / 4, nominal=0.0),
-        Joint("elbow", ACTUATORS["X5-9"], 0.785, 2.356, nominal=math.pi / 2),
+        # Nominal shoulder (about 0.186 rad): a leg at nominal stance holds the body
+        # at the wheels' ride height, so legs and wheels of mixed designs all touch
+        # the ground (at shoulder 0 legs would stand at 0.2855 m, wheels in the air).
+        Joint(
+            "shoulder", ACTUATORS["X8-16"], -math.pi / 4, math.pi / 4,
+            nominal=stance_shoulder(_LEG_GEOMETRY, STANCE_HEIGHT, _LEG_ELBOW_NOMINAL),
+        ),
+        Joint("elbow", ACTUATORS["X5-9"], 0.785, 2.356, nominal=_LEG_ELBOW_NOMINAL),
     ),
-    geometry=MappingProxyType(
-        {"link1": 0.275, "link2": 0.275, "link_radius": 0.02, "link_mass": 0.15, "foot_radius": 0.02}
-    ),
+    geometry=_LEG_GEOMETRY,
     friction=MappingProxyType({"foot": 1.2}),
 )
 
@@ -244,17 +312,7 @@ WHEEL = ModuleType(
         Joint("steer", ACTUATORS["X5-9"], -math.pi / 3, math.pi / 3, nominal=0.0),
         Joint("drive", ACTUATORS["X8-9"], -math.inf, math.inf, nominal=0.0, continuous=True),
     ),
-    geometry=MappingProxyType(
-        {
-            # The steer axis sits on the port; a bracket carries the drive
-            # axle outward and down so the body rides at about 0.23 m.
-            "arm_out": 0.06,
-            "arm_down": 0.1345,
-            "radius": 0.105,
-            "width": 0.0254,
-            "wheel_mass": 0.498,
-        }
-    ),
+    geometry=_WHEEL_GEOMETRY,
     friction=MappingProxyType(
         {"lateral": 1.0, "anisotropic_x": 0.8, "anisotropic_y": 0.8, "anisotropic_z": 1.6}
     ),
