@@ -37,7 +37,7 @@ import numpy as np
 import pybullet as p
 
 from modules_hw.design import Design
-from sim_backend.urdf import design_urdf_path, link_frictions
+from sim_backend.urdf import design_urdf_path, link_frictions, link_name, module_links
 
 __all__ = ["SimConfig", "StepResult", "ModularEnv", "SimError", "state_slices"]
 
@@ -200,7 +200,10 @@ class ModularEnv:
             for i in range(p.getNumJoints(self.body_id, physicsClientId=c))
         }
         self._j = _Joints.of(self.design, [by_name[n] for n in self.joint_names], cfg.force_scale)
-        self._apply_dynamics({p.getJointInfo(self.body_id, i, physicsClientId=c)[12].decode(): i for i in by_name.values()})
+        links = {p.getJointInfo(self.body_id, i, physicsClientId=c)[12].decode(): i for i in by_name.values()}
+        self._apply_dynamics(links)
+        if cfg.self_collision:
+            self._exempt_module_pairs(links)
         self._com_local: tuple[float, float, float] = p.getDynamicsInfo(self.body_id, -1, physicsClientId=c)[3]
 
     def _apply_dynamics(self, links: dict[str, int]) -> None:
@@ -213,6 +216,23 @@ class ModularEnv:
             p.changeDynamics(self.body_id, links.get(fr.link, -1), physicsClientId=c, **kw)
         for j, damping in zip(self._j.index, self._j.damping, strict=True):
             p.changeDynamics(self.body_id, j, jointDamping=float(damping), physicsClientId=c)
+
+    def _exempt_module_pairs(self, links: dict[str, int]) -> None:
+        """No collisions between links of two limb modules whose types both set
+        ``collide_with_other_modules`` to 0 in their catalog geometry (wheels: a
+        modelling simplification, see the catalog). Body and ground contacts stay."""
+        c, b = self._client, self.body_id
+        exempt = [
+            [links[link_name(m.uid, spec.name)] for spec in module_links(self.design.catalog[m.type])]
+            for m in self.design.modules
+            if self.design.catalog[m.type].geometry.get("collide_with_other_modules", 1.0) == 0.0
+            and not self.design.catalog[m.type].floating_base
+        ]
+        for k, own in enumerate(exempt):
+            for other in exempt[k + 1 :]:
+                for i in own:
+                    for j in other:
+                        p.setCollisionFilterPair(b, b, i, j, 0, physicsClientId=c)
 
     # -- Gymnasium-style API ---------------------------------------------------------
 

@@ -8,9 +8,10 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from modules_hw.catalog import STANCE_HEIGHT
 from modules_hw.design import Design, all_designs
-from sim_backend.env import ModularEnv, SimError
-from sim_backend.urdf import UrdfError, design_urdf, design_urdf_path, module_links
+from sim_backend.env import ModularEnv, SimConfig, SimError
+from sim_backend.urdf import UrdfError, design_urdf, design_urdf_path, link_frictions, module_links
 
 
 def _run(env: ModularEnv, action: np.ndarray, steps: int) -> None:
@@ -18,22 +19,28 @@ def _run(env: ModularEnv, action: np.ndarray, steps: int) -> None:
         env.step(action)
 
 
-def test_every_design_settles_upright_at_a_plausible_height() -> None:
+def _ground_parts(env: ModularEnv) -> dict[str, int]:
+    """The limb links that are meant to touch the ground (those with a catalog friction entry): feet, wheels."""
+    c, b = env.client, env.body_id
+    links = {p.getJointInfo(b, i, physicsClientId=c)[12].decode(): i for i in range(p.getNumJoints(b, physicsClientId=c))}
+    return {fr.link: links[fr.link] for fr in link_frictions(env.design) if fr.link in links}
+
+
+def test_every_design_settles_upright_at_stance_height_on_all_its_feet_and_wheels() -> None:
     names = all_designs()
     assert len(names) == 144
-    heights = []
     for name in names:
         with ModularEnv(Design.from_name(name)) as env:
             base = env.reset(seed=0)[0]
-            q, _, _ = env.joint_state()
             assert not env.flipped, name
-            assert 0.12 < base[2] < 0.35, (name, base[2])
-            assert abs(base[3]) < 0.4 and abs(base[4]) < 0.4, (name, base[3:5])
+            assert base[2] == pytest.approx(STANCE_HEIGHT, abs=0.01), (name, base[2])
+            assert abs(base[3]) < 0.05 and abs(base[4]) < 0.05, (name, base[3:5])
             assert np.all(np.isfinite(env.flat_state())), name
             assert env.flat_state().shape == (env.state_dim,)
-            heights.append(base[2])
-    # legs stand taller than wheels: the spread shows the geometry differs per design
-    assert max(heights) - min(heights) > 0.03
+            parts = _ground_parts(env)
+            assert parts, name
+            touching = {pt[3] for pt in p.getContactPoints(env.body_id, env.ground_id, physicsClientId=env.client)}
+            assert touching == set(parts.values()), (name, sorted(n for n, i in parts.items() if i not in touching))
 
 
 def test_urdf_masses_match_the_catalog() -> None:
@@ -97,15 +104,16 @@ def _drive_along(env: ModularEnv, heading: float, seconds: float) -> np.ndarray:
     return env.base_state() - start
 
 
-@pytest.mark.parametrize("heading", [0.0, math.pi])
+@pytest.mark.parametrize("heading", [0.0, math.pi, math.pi / 2, -math.pi / 2])
 def test_driving_the_car_moves_the_body_the_way_its_wheels_point(heading: float) -> None:
-    # Sideways is not tested: wnwwnw's front (and rear) wheels collide when steered toward each other.
+    # sideways (+-y) needs the corner wheels steered toward each other (they pass, see the catalog)
     with ModularEnv(Design.from_name("wnwwnw")) as env:
         env.reset(seed=0)
         delta = _drive_along(env, heading, 3.0)
-    along = delta[0] * math.cos(heading)
-    assert along > 0.3, delta[:6]
-    assert abs(delta[1]) < 0.15 * along, delta[:6]
+    along = delta[0] * math.cos(heading) + delta[1] * math.sin(heading)
+    across = -delta[0] * math.sin(heading) + delta[1] * math.cos(heading)
+    assert along > 0.2, delta[:6]
+    assert abs(across) < 0.15 * along, delta[:6]
     assert abs(math.remainder(delta[5], 2 * math.pi)) < 0.15, delta[:6]
 
 
@@ -252,7 +260,11 @@ def test_leg_kinematics_follow_the_catalog_conventions() -> None:
 
     with ModularEnv(design) as env:
         env.reset(seed=0)
-        np.testing.assert_allclose(foot(), hip + l1 * outward - [0, 0, l2], atol=1e-6)  # nominal stance
+        s, e = leg.joint("shoulder").nominal, leg.joint("elbow").nominal
+        reach = hip + (l1 * math.cos(s) + l2 * math.cos(e - s)) * outward
+        np.testing.assert_allclose(foot(), reach + [0, 0, l1 * math.sin(s) - l2 * math.sin(e - s)], atol=1e-6)
+        # nominal stance: the foot sphere's bottom is STANCE_HEIGHT below the chassis origin (1 m up)
+        assert foot()[2] - leg.geometry["foot_radius"] == pytest.approx(1.0 - STANCE_HEIGHT, abs=1e-6)
         assert foot(shoulder=0.5)[2] > foot()[2] + 0.1  # positive shoulder lifts the leg
         assert foot(elbow=2.0) @ outward < foot() @ outward - 0.1  # a larger elbow folds it back
         tangential = np.array([outward[1], -outward[0], 0.0])  # module +x
@@ -273,19 +285,36 @@ def test_wheel_axle_points_outward_and_positive_steer_turns_it_counterclockwise(
                 np.testing.assert_allclose(axle, [math.cos(heading), math.sin(heading), 0.0], atol=1e-6)
 
 
-def test_neighbouring_wheels_collide_unless_self_collision_is_off() -> None:
-    from sim_backend.env import SimConfig
+def _steered_toward_each_other_touch(design: Design, cfg: SimConfig | None = None) -> bool:
+    with ModularEnv(design, config=cfg) as env:
+        env.reset(seed=0)
+        inward = 0.4  # p1 and p6 (30 and 330 degrees), p3 and p4, steered toward each other
+        _pose_body(env, {"p1.steer": -inward, "p3.steer": inward, "p4.steer": -inward, "p6.steer": inward})
+        p.performCollisionDetection(physicsClientId=env.client)
+        return bool(p.getContactPoints(env.body_id, env.body_id, physicsClientId=env.client))
 
-    def front_pair_touches(cfg: SimConfig) -> bool:
-        with ModularEnv(Design.from_name("wnwwnw"), config=cfg) as env:
-            env.reset(seed=0)
-            inward = 0.4  # p1 and p6 (30 and 330 degrees) steered toward each other
-            _pose_body(env, {"p1.steer": -inward, "p3.steer": inward, "p4.steer": -inward, "p6.steer": inward})
-            p.performCollisionDetection(physicsClientId=env.client)
-            return bool(p.getContactPoints(env.body_id, env.body_id, physicsClientId=env.client))
 
-    assert front_pair_touches(SimConfig())
-    assert not front_pair_touches(SimConfig(self_collision=False))
+def test_neighbouring_wheels_pass_through_each_other_as_the_catalog_says() -> None:
+    from dataclasses import replace
+    from types import MappingProxyType
+
+    from modules_hw.catalog import BODY, LEG, WHEEL, Catalog
+
+    assert WHEEL.geometry["collide_with_other_modules"] == 0.0
+    assert not _steered_toward_each_other_touch(Design.from_name("wnwwnw"))
+    # the same wheels with the flag set collide: the filter follows the catalog, not the type name
+    clashing = replace(WHEEL, geometry=MappingProxyType({**WHEEL.geometry, "collide_with_other_modules": 1.0}))
+    catalog = Catalog((BODY, LEG, clashing))
+    assert _steered_toward_each_other_touch(Design.from_name("wnwwnw", catalog))
+    assert not _steered_toward_each_other_touch(Design.from_name("wnwwnw", catalog), SimConfig(self_collision=False))
+
+
+def test_neighbouring_legs_still_collide() -> None:
+    with ModularEnv(Design.from_name("llllll")) as env:
+        env.reset(seed=0)
+        _pose_body(env, {"p1.base": 5 * math.pi / 6, "p2.base": math.pi / 6})  # p1 and p2 swung toward each other
+        p.performCollisionDetection(physicsClientId=env.client)
+        assert p.getContactPoints(env.body_id, env.body_id, physicsClientId=env.client)
 
 
 def test_random_actions_keep_the_physics_finite_and_bounded_on_every_training_design() -> None:
