@@ -108,3 +108,21 @@ def test_bad_names() -> None:
         Design.from_name("llxlll")
     with pytest.raises(DesignError, match="not a number"):
         Design.from_json('{"type": "body", "children": {"one": {"type": "leg"}}}')
+
+
+def test_leg_nominal_stance_holds_the_body_at_the_wheels_ride_height() -> None:
+    from modules_hw.catalog import PORT_HEIGHT, STANCE_HEIGHT, stance_shoulder, wheel_ride_height
+
+    leg, wheel = CAT["leg"], CAT["wheel"]
+    g = leg.geometry
+    assert wheel_ride_height(wheel.geometry) == pytest.approx(0.23)
+    assert STANCE_HEIGHT == pytest.approx(0.23)
+    s, e = leg.joint("shoulder").nominal, leg.joint("elbow").nominal
+    assert leg.joint("shoulder").lower < s < leg.joint("shoulder").upper
+    # the foot sphere's bottom, relative to the chassis origin (positive shoulder lifts link 1)
+    foot = PORT_HEIGHT + g["link1"] * math.sin(s) - g["link2"] * math.sin(e - s) - g["foot_radius"]
+    assert -foot == pytest.approx(STANCE_HEIGHT, abs=1e-9)
+    # shoulder 0 stands taller (0.2855 m): solving for that height gives 0 back
+    assert stance_shoulder(g, 0.2855, math.pi / 2) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="cannot hold the body"):
+        stance_shoulder(g, 1.0, math.pi / 2)
