@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from types import TracebackType
 
@@ -107,9 +108,13 @@ class EmulatedModules:
     caller decides endpoints, scouting and lease).
     """
 
-    def __init__(self, descriptors: list[Descriptor], config_factory: Callable[[], zenoh.Config]) -> None:
+    def __init__(
+        self, descriptors: list[Descriptor], config_factory: Callable[[], zenoh.Config], wait: float = 0.0
+    ) -> None:
+        """``wait``: seconds to keep retrying while no daemon answers at the endpoints (modules booting first)."""
         self.descriptors = {d.uid: d for d in descriptors}
         self._config_factory = config_factory
+        self.wait = wait
         self._live: dict[str, tuple[zenoh.Session, ModuleAgent]] = {}
         self._lock = threading.Lock()
 
@@ -131,9 +136,24 @@ class EmulatedModules:
         with self._lock:
             if uid in self._live:
                 return
-            session = zenoh.open(self._config_factory())
+            session = self._open()
             self._live[uid] = (session, ModuleAgent(session, self.descriptors[uid]))
         log.info("module %s plugged", uid)
+
+    def _open(self) -> zenoh.Session:
+        """A client session; retried for up to ``wait`` seconds while the daemon is not there yet."""
+        give_up = time.monotonic() + self.wait
+        warned = False
+        while True:
+            try:
+                return zenoh.open(self._config_factory())
+            except zenoh.ZError:
+                if time.monotonic() >= give_up:
+                    raise
+                if not warned:
+                    log.warning("no daemon at the configured endpoints yet; retrying")
+                    warned = True
+                time.sleep(0.2)
 
     def unplug(self, uid: str) -> None:
         """Disconnect module ``uid``: its session closes and its token goes at once."""

@@ -154,3 +154,24 @@ def test_robotd_modules_unplugs_on_schedule_and_plugs_on_command(endpoint: str) 
             proc.kill()
         assert proc.returncode == 0
         assert "unplug wheel-p3 (port 3)" in proc.stdout.read()  # type: ignore[union-attr]
+
+
+def test_daemon_started_after_robotd_modules_finds_them(endpoint: str) -> None:  # noqa: F811
+    from test_discovery import make_daemon, serve_until
+
+    from robotd.control import State
+    from robotd.policy_source import RunnerPolicySource
+
+    proc = subprocess.Popen([*ROBOTD, "modules", "--design", "lwllwl", "--robot", "r1", "--connect", endpoint,
+                             "--duration", "60"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(2.0)  # the modules are up and waiting: no daemon yet
+        assert proc.poll() is None, proc.stderr.read()  # type: ignore[union-attr]
+        daemon, _ = make_daemon(endpoint, RunnerPolicySource.fresh())
+        with daemon:
+            serve_until(daemon, lambda: daemon.state == State.READY, 20.0, "the modules that were there first")
+            assert daemon.controller.design is not None and daemon.controller.design.label() == "lwllwl"
+    finally:
+        proc.kill()
+        proc.wait()

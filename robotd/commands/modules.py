@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unplug", action="append", default=[], metavar="PORT@Ts", help="unplug the module on PORT at T s")
     p.add_argument("--plug", action="append", default=[], metavar="PORT@Ts", help="plug the module on PORT back at T s")
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds (default: run until EOF)")
+    p.add_argument("--wait", type=float, default=float("inf"),
+                   help="seconds to wait for the daemon to come up (default: forever)")
 
 
 def _schedule(items: list[str], action: str) -> list[tuple[float, str, int]]:
@@ -45,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
     endpoints = args.connect or ["tcp/127.0.0.1:7447"]
     lease = args.lease_ms or DEFAULT_MODULE_LEASE_MS
     plan = sorted(_schedule(args.unplug, "unplug") + _schedule(args.plug, "plug"))
-    modules = EmulatedModules(descriptors_for(design, args.robot), lambda: client_config(endpoints, lease_ms=lease))
+    modules = EmulatedModules(descriptors_for(design, args.robot), lambda: client_config(endpoints, lease_ms=lease),
+                              wait=args.wait)
     with modules:
         print(f"robotd modules: {len(modules.descriptors)} modules of {design.label()} for robot {args.robot!r} "
               f"announced to {', '.join(endpoints)}; commands: unplug PORT, plug PORT, list, quit", flush=True)
