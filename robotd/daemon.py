@@ -99,6 +99,7 @@ class Daemon:
         self._dirty_since: float | None = None
         self._last_status = 0.0
         self._bad_inputs = 0
+        self._drops_reported = 0
 
     # -- lifecycle ------------------------------------------------------------------
 
@@ -219,6 +220,7 @@ class Daemon:
                 self.telemetry.submit(boxes)
         self._flush_events()
         if time.monotonic() - self._last_status > self.settings.status_period:
+            self._report_drops()
             self._publish(self._status("periodic"))
         return record
 
@@ -244,6 +246,14 @@ class Daemon:
             raise
 
     # -- events and status ------------------------------------------------------------
+
+    def _report_drops(self) -> None:
+        drops = self.telemetry.drops if self.telemetry is not None else 0
+        if drops > self._drops_reported:
+            self._record([Event("telemetry", f"telemetry dropped {drops - self._drops_reported} items "
+                                             f"({drops} in all): the sink cannot keep up", "WARN")])
+            self._drops_reported = drops
+            self._flush_events()
 
     def _record(self, events: list[Event]) -> None:
         self.controller.events.extend(events)
