@@ -132,7 +132,7 @@ class Loop:
             with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
                 outs = list(self._bar(list(pool.map(_trajopt_design, tasks)), f"trajopt {i}"))
         scores = [v for o in outs for v in o["scores"]]
-        clock = {k: sum(o["seconds"][k] for o in outs) for k in ("seed", "plan", "sim")}
+        clock = {k: sum(o["seconds"].get(k, 0.0) for o in outs) for k in outs[0]["seconds"]}
         return {"mpc_metric": float(np.mean(scores)), "plan_cost": float(np.mean([o["cost"] for o in outs])),
                 "runs": len(scores), **{f"seconds_{k}": v for k, v in clock.items()},
                 **{f"mpc_metric_{o['design']}": float(np.mean(o["scores"])) for o in outs}}
@@ -211,11 +211,12 @@ def _trajopt_design(task: _TrajTask) -> dict[str, Any]:
     if task.policy is not None:
         policy = load_checkpoint(task.policy, kind="policy")[0]
         seeder = policy_seeder(policy, model, design, task.cfg.horizon)
-    res = run_mpc(design, task.goals, _planner(model, design, task.cfg), task.cfg, seeder, task.starts,
-                  seed=task.seed)
+    planner = _planner(model, design, task.cfg)
+    res = run_mpc(design, task.goals, planner, task.cfg, seeder, task.starts, seed=task.seed)
     save_trajdata(res.data, task.out)
+    seconds = {**res.seconds, **{f"ddp_{k}": v for k, v in getattr(planner, "timings", {}).items()}}
     return {"design": task.design, "scores": _run_scores(res.data), "cost": float(np.mean(res.plan_cost)),
-            "seconds": res.seconds}
+            "seconds": seconds}
 
 
 def _planner(model: torch.nn.Module, design: Design, t: TrajOptConfig) -> Any:

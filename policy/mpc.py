@@ -181,14 +181,18 @@ def ddp_planner(model: torch.nn.Module, design: Design, horizon: int = 20, dt: f
 
     cost_cfg = CostConfig(dt=dt, gait_amplitude=gait_amplitude)
     configs: dict[int, PlanConfig] = {}
+    timings: dict[str, float] = {}
 
     def plan(x0: Tensor, goals: Tensor, seeds: Tensor, u_prev: Tensor, iterations: int, t0: Tensor
              ) -> tuple[Tensor, Tensor]:
         cfg = configs.setdefault(iterations, PlanConfig(horizon=horizon, ddp=DDPConfig(iterations=iterations),
                                                         cost=cost_cfg))
         res = solve_plan(model, design, x0, goals, seeds, cfg, prev_actions=u_prev, t0=t0)  # type: ignore[arg-type]
+        for k, v in res.timings.items():
+            timings[k] = timings.get(k, 0.0) + v
         return res.actions, res.cost
 
+    plan.timings = timings  # type: ignore[attr-defined]  # seconds per solver phase, summed over calls
     return plan
 
 
