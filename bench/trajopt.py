@@ -94,6 +94,8 @@ def time_linearisation(f: ModelDynamics, x: Tensor, u: Tensor) -> None:
     ways = {
         "rev (vjp, vmap over 48 rows), chunk 8": lambda: jacobians(f, x, u, "rev", 8),
         "rev, all rows at once": lambda: jacobians(f, x, u, "rev", None),
+        "loop (a plain backward pass per row, all points)": lambda: jacobians(f, x, u, "loop"),
+        "loop, bfloat16 matrix products": lambda: jacobians(f, x, u, "loop", low_precision=True),
         "fwd (jvp, vmap over n+m columns), chunk 8": lambda: jacobians(f, x, u, "fwd", 8),
         "rev, bfloat16 matrix products": lambda: jacobians(f, x, u, "rev", 8, low_precision=True),
         "central finite differences, one batched call": lambda: jacobians(f, x, u, "fd"),
@@ -102,11 +104,11 @@ def time_linearisation(f: ModelDynamics, x: Tensor, u: Tensor) -> None:
     with torch.no_grad():
         t0 = time.perf_counter()
         f(x, u)
-        print(f"  {'one forward pass (for scale)':48s} {1e3 * (time.perf_counter() - t0) / x.shape[0]:8.3f}")
+        print(f"  {'one forward pass (for scale)':50s} {1e3 * (time.perf_counter() - t0) / x.shape[0]:8.3f}")
     for name, run in ways.items():
         t0 = time.perf_counter()
         run()
-        print(f"  {name:48s} {1e3 * (time.perf_counter() - t0) / x.shape[0]:8.3f}")
+        print(f"  {name:50s} {1e3 * (time.perf_counter() - t0) / x.shape[0]:8.3f}")
 
 
 class _Dx(nn.Module):
@@ -181,7 +183,7 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=8)
     ap.add_argument("--bf16", action="store_true", help="linearise with bfloat16 matrix products")
     ap.add_argument("--also-bf16", action="store_true", help="also time a solve with bfloat16 Jacobians")
-    ap.add_argument("--mode", default="rev", choices=["rev", "fwd", "fd"])
+    ap.add_argument("--mode", default="rev", choices=["rev", "loop", "fwd", "fd"])
     ap.add_argument("--skip-mpc", action="store_true")
     ap.add_argument("--linearisation", action="store_true", help="also time the ways to linearise")
     ap.add_argument("--plot", default="", help="write a PNG of cost per iteration and wall times here")

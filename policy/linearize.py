@@ -8,6 +8,8 @@ reverse-mode product with the cotangent ``e_j`` on all rows. ``torch.func``
 vmaps these over the basis, so one call linearises all ``T * B`` points:
 
 - ``"rev"``: one forward pass, then ``n`` vector-Jacobian products batched;
+- ``"loop"``: one forward pass, then ``n`` plain backward passes, each over
+  all points at once (no vmap; no per-time-step loop either);
 - ``"fwd"``: ``n + m`` Jacobian-vector products batched (the primal once);
 - ``"fd"``: central finite differences, ``2 (n + m)`` perturbed copies in
   one batched call (what the paper's authors used; a reference).
@@ -42,7 +44,7 @@ __all__ = [
     "design_angle_mask",
 ]
 
-Mode = Literal["rev", "fwd", "fd"]
+Mode = Literal["rev", "loop", "fwd", "fd"]
 
 _Fn = Callable[[Tensor, Tensor], Tensor]
 
@@ -69,6 +71,16 @@ def _jac_rev(f: _Fn, x: Tensor, u: Tensor, chunk: int | None) -> tuple[Tensor, T
     y, pullback = primal[0], primal[1]
     grads = vmap(pullback, chunk_size=chunk)(_basis(y.shape[-1], y.shape[0], y))
     return grads[0].transpose(0, 1), grads[1].transpose(0, 1)
+
+
+def _jac_loop(f: _Fn, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+    """Reverse mode, one plain backward pass per output row over all points (no vmap)."""
+    with torch.enable_grad():
+        xs, us = x.clone().requires_grad_(True), u.clone().requires_grad_(True)
+        y = f(xs, us)
+        rows = [torch.autograd.grad(y[:, j].sum(), [xs, us], retain_graph=j < y.shape[1] - 1)
+                for j in range(y.shape[1])]
+    return torch.stack([r[0] for r in rows], 1), torch.stack([r[1] for r in rows], 1)
 
 
 def _jac_fwd(f: _Fn, x: Tensor, u: Tensor, chunk: int | None) -> tuple[Tensor, Tensor]:
@@ -117,11 +129,13 @@ def jacobians(
         return a.to(x.dtype), b.to(x.dtype)
     if mode == "rev":
         return _jac_rev(f, x.detach(), u.detach(), chunk)
+    if mode == "loop":
+        return _jac_loop(f, x.detach(), u.detach())
     if mode == "fwd":
         return _jac_fwd(f, x.detach(), u.detach(), chunk)
     if mode == "fd":
         return finite_difference_jacobians(f, x.detach(), u.detach())
-    raise LinearizeError(f"unknown linearisation mode {mode!r}; use 'rev', 'fwd' or 'fd'")
+    raise LinearizeError(f"unknown linearisation mode {mode!r}; use 'rev', 'loop', 'fwd' or 'fd'")
 
 
 @dataclass(frozen=True)

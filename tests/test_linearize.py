@@ -37,7 +37,7 @@ def _points(design: Design, count: int, dtype: torch.dtype = torch.float64) -> t
 
 
 @pytest.mark.parametrize("name", ["wnwwnw", "lwllwl"])
-@pytest.mark.parametrize("mode", ["rev", "fwd"])
+@pytest.mark.parametrize("mode", ["rev", "loop", "fwd"])
 def test_model_jacobians_equal_autograd(name: str, mode: str) -> None:
     design = Design.from_name(name)
     f = ModelDynamics(_model(), design)
