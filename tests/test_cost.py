@@ -45,7 +45,9 @@ def test_weight_table_follows_the_catalog_rule() -> None:
     terms = joint_terms(Design.from_name("lwnnnn"), CostConfig())
     # body has 12 entries; the leg's three angles come next, then its velocities, then the wheel
     assert [(t.state_index, t.weight) for t in terms] == [(12, 1.5), (13, 3.0), (14, 3.0), (18, 0.4)]
-    assert [t.nominal for t in terms] == [math.pi / 2, 0.0, math.pi / 2, 0.0]
+    shoulder = Design.from_name("lwnnnn").catalog["leg"].joint("shoulder").nominal  # solved from the stance geometry
+    assert shoulder == pytest.approx(0.1857, abs=1e-4)
+    assert [t.nominal for t in terms] == [math.pi / 2, shoulder, math.pi / 2, 0.0]
     assert all(t.gait_phase is None for t in terms)
     gait = joint_terms(Design.from_name("llnnnn"), CostConfig(gait_amplitude=0.65))
     phases = [t.gait_phase for t in gait if t.gait_phase is not None]
