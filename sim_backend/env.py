@@ -14,7 +14,10 @@ force limit 0.8 * effort. Reset drops the robot from 0.3 m and settles it
 for 100 physics steps with the joints held at their start angles (nominal,
 plus +-pi/8 uniform noise with ``start_noise``; then joint velocities get
 +-0.1 vmax noise). An episode terminates when |roll| or |pitch| exceeds
-pi/2 (the body's z axis points below the horizon).
+pi/2 (the body's z axis points below the horizon). Links of the robot collide
+with each other (not parent/child pairs), except two limb modules whose
+types both set geometry ``collide_with_other_modules`` to 0 (neighbouring
+wheels, see the catalog); the body and the ground collide with everything.
 
 States follow the catalog's layout: the body has 12 world-frame entries
 (x, y, z, roll, pitch, yaw of the chassis frame, world linear velocity of
@@ -77,7 +80,7 @@ class SimConfig:
     gravity: float = 9.81
     """Gravitational acceleration [m/s^2]."""
     self_collision: bool = True
-    """Links of the robot collide with each other (parent/child pairs never do)."""
+    """Links of the robot collide with each other (parent/child pairs never do, nor modules exempted by the catalog)."""
     visual_shapes: bool = False
     """Load the URDF's visual shapes (only a GUI or camera images need them; loading is 3x slower)."""
 
