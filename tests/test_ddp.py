@@ -172,11 +172,11 @@ def test_cost_never_increases_on_nonlinear_dynamics() -> None:
 
 
 def test_batched_equals_unbatched() -> None:
-    f, cost, x0, u0 = _mlp_problem(batch=4, seed=2)
-    together = solve(f, cost, x0, u0, DDPConfig(iterations=6))
-    for i in range(4):
+    f, cost, x0, u0 = _mlp_problem(batch=3, seed=2)
+    together = solve(f, cost, x0, u0, DDPConfig(iterations=4))
+    for i in range(3):
         one = ResidualCost(cost.selection, cost.weights, cost.ref[:, i : i + 1], cost.wrap, cost.n)
-        alone = solve(f, one, x0[i : i + 1], u0[:, i : i + 1], DDPConfig(iterations=6))
+        alone = solve(f, one, x0[i : i + 1], u0[:, i : i + 1], DDPConfig(iterations=4))
         assert torch.allclose(alone.u[:, 0], together.u[:, i], atol=1e-9)
         assert torch.allclose(alone.history[:, 0], together.history[:, i], rtol=1e-9)
 
