@@ -210,6 +210,15 @@ class CanBackend(Backend):
         """Send the Estop frame to every axis (they disarm with ESTOP_REQUESTED until Clear_Errors)."""
         self._stop_axes(estop=True)
 
+    def clear_errors(self) -> None:
+        """Clear_Errors to every axis: the operator's reset after an E-stop or a drive fault."""
+        if self._design is None or not self._buses:
+            return
+        for bus, node in self._axes():
+            self._send(bus, od.ClearErrors(node))
+        for cache in self._caches.values():
+            cache.clear_errors()
+
     def _stop_axes(self, estop: bool) -> None:
         self._active = False
         if self._design is None or not self._buses:
