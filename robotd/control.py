@@ -36,7 +36,7 @@ from modules_hw.errors import RobotdError
 from policy import layouts
 from robotd.messages import Goal, MessageError
 from robotd.observation import ObservationBuilder, goal_to_displacement
-from robotd.policy_source import CheckpointError, DesignPolicy, PolicySource
+from robotd.policy_source import DesignPolicy, PolicySource
 from robotd.timing import TimingStats
 
 __all__ = ["State", "ControlSettings", "Event", "TickRecord", "Controller"]
@@ -135,6 +135,8 @@ class Controller:
         self._goal_rejections = 0
         self._last_rejection_event = -math.inf
         self._limits = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+        self.warmup_s = 0.0
+        """How long the policy's warm-up forward for the latest design took [s]."""
 
     # -- events ---------------------------------------------------------------------
 
@@ -174,9 +176,25 @@ class Controller:
         return goal
 
     def estop(self, source: str = "") -> None:
-        """Latch SAFE_STOP with zero commands; only :meth:`reset` leaves it."""
+        """Latch SAFE_STOP with zero commands; only :meth:`reset` leaves it.
+
+        Zero command and idle first; then, where the backend has an ``estop()``
+        method (the can backend: the ODrive Estop frame), that as well.
+        :meth:`reset` calls the backend's ``clear_errors()`` where it has one.
+        """
         self._zero_and_idle()
+        self._backend_call("estop", "backend E-stop")
         self._set_state(State.SAFE_STOP, f"E-stop{' from ' + source if source else ''}")
+
+    def _backend_call(self, name: str, what: str) -> None:
+        """Call the backend's optional method ``name`` (``estop``, ``clear_errors``) where it has one."""
+        method = getattr(self.backend, name, None)
+        if not self._configured or not callable(method):
+            return
+        try:
+            method()
+        except BackendFault as exc:
+            self._emit("fault", f"{what} failed: {exc}", "ERROR")
 
     def reset(self) -> None:
         """Leave SAFE_STOP: READY again (re-configuring the backend) or DISCOVERING without a design."""
@@ -185,6 +203,7 @@ class Controller:
         if self.design is None:
             self._set_state(State.DISCOVERING, "reset without a design")
             return
+        self._backend_call("clear_errors", "clearing drive errors")
         if self._configure(self.design, self._transports):
             self._set_state(State.READY, "reset")
 
@@ -206,8 +225,8 @@ class Controller:
             return
         self._emit("design", f"design {design.label()} ({len(design.modules)} modules)", design=design.label())
         try:
-            self._policy = self.policy_source.for_design(design)
-        except CheckpointError as exc:
+            self._policy = self._warm(self.policy_source.for_design(design), design)
+        except RobotdError as exc:  # CheckpointError, or a warm-up forward that fails
             self._emit("fault", f"policy refuses design {design.label()}: {exc}", "ERROR")
             self._set_state(State.DISCOVERING if self.state != State.SAFE_STOP else State.SAFE_STOP,
                             "no policy for this design")
@@ -219,6 +238,18 @@ class Controller:
             return  # stays latched; reset configures the backend
         if self._configure(design, transports):
             self._set_state(State.READY, f"design {design.label()} ready")
+
+    def _warm(self, policy: DesignPolicy, design: Design) -> DesignPolicy:
+        """One forward on zero inputs, so the first ACTIVE tick is not a cold start.
+
+        A fresh process's first forward takes several tenths of a second
+        (lazy initialisation in torch), longer than an ODrive's watchdog.
+        """
+        dims = layouts.policy_in_dims(design.catalog)
+        start = time.perf_counter()
+        policy([np.zeros(dims[m.type]) for m in design.modules])
+        self.warmup_s = time.perf_counter() - start
+        return policy
 
     def _configure(self, design: Design, transports: Mapping[str, Mapping[str, Any]] | None) -> bool:
         self._armed = False
