@@ -2,6 +2,14 @@
 
 Both runs unplug a module mid-run (``--hotplug``): the emulated robot loses it from the physics
 and the bus, as the sim backend rebuilds its world without it.
+
+The sim demo runs in lock-step (deterministic); the CAN demo is paced to the wall clock through
+emulated drives, so its body velocities vary from run to run. What must match exactly is compared
+exactly (designs per segment, the design / state events, no fault); body velocities are compared
+per axis with tolerances set from the measured spread. Five CAN runs on a 2-core machine at load
+7.4-9.1 differed from the sim run by at most 0.013 m/s in vx, vy and 0.099 rad/s in wz (the
+untrained policy spins the body at about -0.95 rad/s in the x segments; both paths do), and by
+at most 0.02 in the metric. The tolerances below leave about 4x / 2x / 5x margin on those.
 """
 
 from __future__ import annotations
@@ -9,12 +17,23 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
+TOL_TRANSLATION = 0.05
+"""m/s, per vx / vy component (measured spread 0.013)."""
+TOL_YAW = 0.2
+"""rad/s, wz (measured spread 0.099; the goal's yaw rate is 0.825)."""
+TOL_METRIC = 0.1
+"""Velocity-matching metric (measured spread 0.02)."""
+ORDERED_KINDS = ("design", "state", "fault")
+"""Events whose order is the design sequence."""
+UNORDERED_KINDS = ("module_joined", "module_left")
+"""Module joins / leaves arrive over Zenoh in any order."""
 
 
 def demo(backend: str, tmp_path: Path) -> dict[str, Any]:
@@ -27,15 +46,35 @@ def demo(backend: str, tmp_path: Path) -> dict[str, Any]:
     return summary
 
 
+def events(summary: dict[str, Any]) -> tuple[list[str], Counter[str]]:
+    ordered = [e["message"] for e in summary["events"] if e["kind"] in ORDERED_KINDS]
+    others = Counter(f"{e['kind']}: {e['message']}" for e in summary["events"] if e["kind"] in UNORDERED_KINDS)
+    return ordered, others
+
+
+def test_events_compare_the_design_sequence_not_join_order() -> None:
+    a = {"events": [{"kind": "module_joined", "message": "x joined"}, {"kind": "module_joined", "message": "y joined"},
+                    {"kind": "state", "message": "DISCOVERING -> READY"}]}
+    b = {"events": [{"kind": "module_joined", "message": "y joined"}, {"kind": "module_joined", "message": "x joined"},
+                    {"kind": "state", "message": "DISCOVERING -> READY"}]}
+    assert events(a) == events(b)
+    b["events"].append({"kind": "fault", "message": "stale"})
+    assert events(a) != events(b)
+
+
 @pytest.mark.slow
 def test_can_demo_matches_the_sim_demo(tmp_path: Path) -> None:
     can, sim = demo("can", tmp_path), demo("sim", tmp_path)
     assert can["backend"] == "can" and sim["backend"] == "sim"
     assert [s["designs"] for s in can["segments"]] == [s["designs"] for s in sim["segments"]]
     assert can["designs"] == sim["designs"] == ["llllll", "lnllll"]
+    assert not any(e["kind"] == "fault" for e in can["events"])
+    assert events(can) == events(sim), "the same joins, leaves, designs and state changes"
     for c, s in zip(can["segments"], sim["segments"], strict=True):
+        assert c["goal"] == s["goal"]
         assert c["active_ticks"] >= s["active_ticks"] - 2, "the CAN path stayed ACTIVE (no fault)"
         # same policy, same physics, through CAN frames and emulated drives: close body velocities
-        assert c["achieved"] == pytest.approx(s["achieved"], abs=0.12), c["name"]
-    assert can["metric"] == pytest.approx(sim["metric"], abs=0.1)
-    assert not any(e["kind"] == "fault" for e in can["events"])
+        (cvx, cvy, cwz), (svx, svy, swz) = c["achieved"], s["achieved"]
+        assert (cvx, cvy) == pytest.approx((svx, svy), abs=TOL_TRANSLATION), c["name"]
+        assert cwz == pytest.approx(swz, abs=TOL_YAW), c["name"]
+    assert can["metric"] == pytest.approx(sim["metric"], abs=TOL_METRIC)
