@@ -16,6 +16,10 @@ queue is full the item is dropped and counted). The worker logs to one
 ``robot/velocity/achieved``          achieved vx, vy, wz (where known: sim)
 ``robot/loop/<m>``                   ``work_ms``, ``deadline_misses``,
                                      ``telemetry_drops``
+``robot/backend/<name>``             the backend's ``Feedback.info`` figures, one
+                                     scalar each (can: ``can_bus_load``,
+                                     ``can_bits_per_tick``, ``can_frames_per_tick``,
+                                     ``can_decode_errors``; sim: ``sim_time``)
 ``robot/state``                      state code (0 DISCOVERING .. 3 SAFE_STOP)
 ``robot/events``                     TextLog: joins, leaves, state changes, faults
 ``robot/world/links``                Boxes3D around the links (sim)
@@ -94,6 +98,7 @@ def default_blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="/robot/body", name="body attitude and rate"),
                 rrb.TimeSeriesView(origin="/robot/joints", name="joints"),
                 rrb.TimeSeriesView(origin="/robot/loop", name="loop timing"),
+                rrb.TimeSeriesView(origin="/robot/backend", name="backend (bus load)"),
             ),
             column_shares=[2, 3],
         ),
@@ -186,6 +191,8 @@ class Telemetry:
         fb = r.feedback
         if fb is None or r.design is None:
             return
+        for name, value in fb.info.items():
+            rec.log(f"robot/backend/{name}", rr.Scalars(float(value)))
         rec.log("robot/body/attitude", rr.Scalars(fb.imu.rpy))
         rec.log("robot/body/rate", rr.Scalars(fb.imu.gyro))
         if fb.base_state is not None:
