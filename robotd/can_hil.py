@@ -350,7 +350,9 @@ def demo_rig(design: Design, settings: Any) -> Any:
     """
     from robotd.demo import DemoRig
 
-    backend = HilCanBackend(announced_design(design, settings.robot), channel=DEMO_CHANNEL, pace_dt=DEMO_CONTROL_DT)
+    can_log = settings.can_log
+    backend = HilCanBackend(announced_design(design, settings.robot), channel=DEMO_CHANNEL, pace_dt=DEMO_CONTROL_DT,
+                            can_log=str(can_log) if can_log is not None else None)
     return DemoRig(backend, backend.robot.transports)
 
 

@@ -89,6 +89,12 @@ class DemoSettings:
     """Replay this recorded event file (``robotd teleop --record``) instead of a device."""
     gamepad_seconds: float = 30.0
     """How long a gamepad run lasts [s]."""
+    can_log: Path | None = None
+    """``can`` backend only: write every CAN frame sent and received to this candump log."""
+
+    def __post_init__(self) -> None:
+        if self.can_log is not None and self.backend != "can":
+            raise ConfigError(f"--can-log needs the can backend, not {self.backend!r}; add --backend can")
 
 
 @dataclass

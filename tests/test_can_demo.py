@@ -23,6 +23,8 @@ from typing import Any
 
 import pytest
 
+from modules_hw import odrive as od
+
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
 TOL_TRANSLATION = 0.05
 """m/s, per vx / vy component (measured spread 0.013)."""
@@ -36,9 +38,10 @@ UNORDERED_KINDS = ("module_joined", "module_left")
 """Module joins / leaves arrive over Zenoh in any order."""
 
 
-def demo(backend: str, tmp_path: Path) -> dict[str, Any]:
+def demo(backend: str, tmp_path: Path, *extra: str) -> dict[str, Any]:
     out = subprocess.run(
-        [*ROBOTD, "demo", "--backend", backend, "--json", "--hotplug", "--segment-seconds", "1", "--no-rerun-save"],
+        [*ROBOTD, "demo", "--backend", backend, "--json", "--hotplug", "--segment-seconds", "1", "--no-rerun-save",
+         *extra],
         capture_output=True, text=True, timeout=180, cwd=tmp_path,
     )
     assert out.returncode == 0, out.stderr[-2000:]
@@ -64,7 +67,7 @@ def test_events_compare_the_design_sequence_not_join_order() -> None:
 
 @pytest.mark.slow
 def test_can_demo_matches_the_sim_demo(tmp_path: Path) -> None:
-    can, sim = demo("can", tmp_path), demo("sim", tmp_path)
+    can, sim = demo("can", tmp_path, "--can-log", "bus.log"), demo("sim", tmp_path)
     assert can["backend"] == "can" and sim["backend"] == "sim"
     assert [s["designs"] for s in can["segments"]] == [s["designs"] for s in sim["segments"]]
     assert can["designs"] == sim["designs"] == ["llllll", "lnllll"]
@@ -78,3 +81,16 @@ def test_can_demo_matches_the_sim_demo(tmp_path: Path) -> None:
         assert (cvx, cvy) == pytest.approx((svx, svy), abs=TOL_TRANSLATION), c["name"]
         assert cwz == pytest.approx(swz, abs=TOL_YAW), c["name"]
     assert can["metric"] == pytest.approx(sim["metric"], abs=TOL_METRIC)
+    commands = logged_commands(tmp_path / "bus.log")
+    assert commands[od.Cmd.SET_INPUT_VEL] >= 6 * 3 * 50, "a Set_Input_Vel per joint per ACTIVE tick"
+    assert commands[od.Cmd.GET_ENCODER_ESTIMATES] > commands[od.Cmd.SET_INPUT_VEL], "and the feedback received"
+    assert commands[od.Cmd.ESTOP] == 0
+
+
+def logged_commands(path: Path) -> Counter[int]:
+    """ODrive command id -> frames in a candump log (``(stamp) channel ID#DATA`` lines)."""
+    counts: Counter[int] = Counter()
+    for line in path.read_text().splitlines():
+        frame = line.split()[2]
+        counts[int(frame.split("#")[0], 16) & 0x1F] += 1
+    return counts

@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gamepad-events", type=Path, metavar="FILE",
                    help="replay a recorded event file (robotd teleop --record) instead of a device")
     p.add_argument("--gamepad-seconds", type=float, default=30.0, help="length of a gamepad run (default 30 s)")
+    p.add_argument("--can-log", type=Path, metavar="FILE.log",
+                   help="write every CAN frame sent and received to this candump log (--backend can only)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -46,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         settle_seconds=args.settle_seconds, hotplug=args.hotplug, hotplug_port=args.hotplug_port,
         realtime=args.realtime, policy=args.policy, telemetry=telemetry,
         gamepad=args.gamepad or args.gamepad_events is not None, gamepad_device=args.gamepad_device,
-        gamepad_events=args.gamepad_events, gamepad_seconds=args.gamepad_seconds,
+        gamepad_events=args.gamepad_events, gamepad_seconds=args.gamepad_seconds, can_log=args.can_log,
     )
     summary = run_demo(settings)
     if args.json:

@@ -6,6 +6,7 @@ import argparse
 import signal
 import threading
 from pathlib import Path
+from typing import Any
 
 HELP = "run the daemon on the robot with a TOML config (see configs/robot.example.toml)"
 
@@ -15,7 +16,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun-save", type=Path, metavar="FILE.rrd", help="also write telemetry to this file")
     p.add_argument("--rerun-connect", metavar="URL", help="also stream telemetry to this viewer")
     p.add_argument("--rerun-serve", action="store_true", help="also serve telemetry over gRPC")
+    p.add_argument("--can-log", type=Path, metavar="FILE.log",
+                   help="write every CAN frame sent and received to this candump log (can backend only)")
     p.add_argument("--max-seconds", type=float, default=None, help="stop after this long (tests)")
+
+
+def backend_options(name: str, options: dict[str, Any], can_log: Path | None) -> dict[str, Any]:
+    """The backend's options with ``--can-log`` added; ConfigError for a backend other than can."""
+    from robotd.errors import ConfigError
+
+    if can_log is None:
+        return dict(options)
+    if name != "can":
+        raise ConfigError(f"--can-log needs the can backend; this config's backend is {name!r}")
+    return {**options, "can_log": str(can_log)}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,8 +46,9 @@ def run(args: argparse.Namespace) -> int:
     tele = config.telemetry
     overrides = {"save": args.rerun_save, "connect": args.rerun_connect, "serve": args.rerun_serve or None}
     tele = dataclasses.replace(tele, **{k: v for k, v in overrides.items() if v is not None})
+    options = backend_options(config.backend.name, config.backend.options, args.can_log)
     policy = load_policy_source(config.policy)
-    backend = create_backend(config.backend.name, config.backend.options)
+    backend = create_backend(config.backend.name, options)
     telemetry = Telemetry(tele) if tele.enabled else None
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
