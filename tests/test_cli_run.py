@@ -157,7 +157,7 @@ def test_robotd_modules_unplugs_on_schedule_and_plugs_on_command(endpoint: str) 
 
 
 def test_daemon_started_after_robotd_modules_finds_them(endpoint: str) -> None:  # noqa: F811
-    from test_discovery import make_daemon, serve_until
+    from test_discovery import label, make_daemon, serve_until
 
     from robotd.control import State
     from robotd.policy_source import RunnerPolicySource
@@ -170,8 +170,9 @@ def test_daemon_started_after_robotd_modules_finds_them(endpoint: str) -> None: 
         assert proc.poll() is None, proc.stderr.read()  # type: ignore[union-attr]
         daemon, _ = make_daemon(endpoint, RunnerPolicySource.fresh())
         with daemon:
-            serve_until(daemon, lambda: daemon.state == State.READY, 20.0, "the modules that were there first")
-            assert daemon.controller.design is not None and daemon.controller.design.label() == "lwllwl"
+            # READY can come first with part of the design (the body alone); wait for the whole of it
+            serve_until(daemon, lambda: daemon.state == State.READY and label(daemon) == "lwllwl", 20.0,
+                        "the modules that were there first")
     finally:
         proc.kill()
         proc.wait()
