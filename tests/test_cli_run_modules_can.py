@@ -66,9 +66,12 @@ def test_modules_backend_can_is_found_and_driven_by_the_daemon(
     monkeypatch.setattr(sys, "stdin", os.fdopen(read_end))
     result: list[int] = []
     argv = ["modules", "--design", "lnnnnw", "--robot", ROBOT, "--connect", endpoint, "--backend", "can",
-            "--can-interface", "virtual", "--can-channel", channel, "--calib-dir", str(calib), "--duration", "60"]
+            "--can-interface", "virtual", "--can-channel", channel, "--calib-dir", str(calib), "--duration", "60",
+            "--can-watchdog", "2"]  # not a watchdog test; stalls of 0.3-0.4 s were seen on a loaded machine
     settings = DaemonSettings(robot=ROBOT, zenoh=ZenohSettings(listen=(endpoint,)))
-    backend = CanBackend(interface="virtual", calibration_dir=str(calib))
+    # not a staleness test: a loaded CI machine can starve the emulator thread past the 0.1 s default
+    backend = CanBackend(interface="virtual", calibration_dir=str(calib), feedback_timeout_s=1.0,
+                         heartbeat_timeout_s=1.0)
     with Daemon(settings, backend, RunnerPolicySource.fresh()) as daemon:
         agents = threading.Thread(target=lambda: result.append(main(argv)), daemon=True)
         agents.start()

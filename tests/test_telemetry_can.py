@@ -31,7 +31,9 @@ def test_can_bus_figures_are_logged_per_tick(tmp_path: Path) -> None:
 
     with emulated_can_robot(DESIGN, channel, plant=FirstOrderPlant(DESIGN.num_joints),
                             calibration_dir=tmp_path / "calib") as robot:
-        backend = CanBackend(interface="virtual", calibration_dir=str(robot.calibration_dir))
+        # not a staleness test: a loaded CI machine can starve the emulator thread past the 0.1 s default
+        backend = CanBackend(interface="virtual", calibration_dir=str(robot.calibration_dir),
+                             feedback_timeout_s=1.0, heartbeat_timeout_s=1.0)
         ctl = Controller(backend, RunnerPolicySource.fresh(seed=0), sink=sink)
         ctl.set_design(DESIGN, robot.transports)
         assert ctl.state == State.READY

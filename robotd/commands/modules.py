@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--can-interface", default="socketcan",
                    help="python-can interface of the emulated axes (default socketcan; virtual: in-process only)")
     p.add_argument("--can-channel", default="vcan0", help="CAN channel of the emulated axes (default vcan0)")
+    p.add_argument("--can-watchdog", type=float, default=0.3, metavar="SECONDS",
+                   help="watchdog of the emulated drives: idle without a command for this long (default 0.3; 0: off)")
     p.add_argument("--calib-dir", type=Path, default=None, metavar="DIR",
                    help="emulate drives with random encoder zeros and directions and write their factory "
                         "calibration here (give the daemon the same calibration_dir); default: identity drives")
@@ -88,10 +90,14 @@ def _can_hardware(args: argparse.Namespace, design: Any) -> Any:
     """Emulated ODrive axes + IMU + PyBullet for ``design`` on ``--can-channel``, running."""
     import can
 
+    from modules_hw.odrive_emulator import EmulatorConfig
     from robotd.can_hil import EmulatedRobot, HilConfig, announced_design
     from robotd.errors import ConfigError
 
-    config = HilConfig(interface=args.can_interface, hardware_seed=0 if args.calib_dir is not None else None)
+    if args.can_watchdog < 0:
+        raise ConfigError(f"--can-watchdog must be 0 (off) or positive seconds, not {args.can_watchdog}")
+    config = HilConfig(interface=args.can_interface, hardware_seed=0 if args.calib_dir is not None else None,
+                       emulator=EmulatorConfig(watchdog_timeout_s=args.can_watchdog))
     try:
         robot = EmulatedRobot(announced_design(design, args.robot), args.can_channel, config=config,
                               calibration_dir=args.calib_dir)
