@@ -126,6 +126,7 @@ class ModelTrainer:
         self.opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.history: list[dict[str, Any]] = []
         self._val_batch = self._fixed_val_batch()
+        self._val_scales: dict[str, dict[str, torch.Tensor]] = {}
 
     def fit_normalisation(self, windows: int = 2000) -> None:
         """Set the model's normalisation from training windows of one step."""
@@ -180,7 +181,7 @@ class ModelTrainer:
         for g, name in enumerate(names):
             single = self._design_slice(self._val_batch, g, name)
             err, base = self.model.multistep_error(single.graph, single.states, single.actions,
-                                                   self._val_scale(single))
+                                                   self._val_scale(name))
             out["designs"][name] = {"error": float(err.mean()), "baseline": float(base.mean()),
                                     "error_per_step": [float(e) for e in err]}
         vals = out["designs"].values()
@@ -189,12 +190,24 @@ class ModelTrainer:
         self.history.append(out)
         return out
 
-    def _val_scale(self, batch: Batch) -> dict[str, torch.Tensor]:
-        """Error unit: the validation data's own one-step delta std (comparable across models)."""
-        one = {t: v[:2] for t, v in batch.states.items()}
-        stats = normalisation_stats(self.model.catalog, one, {t: v[:1] for t, v in batch.actions.items()})
-        return {t: (stats[t]["out_std"] if t in stats else torch.ones(1)).clamp_min(1e-6)
-                for t in self.model.catalog.names}
+    def _val_scale(self, name: str) -> dict[str, torch.Tensor]:
+        """Error unit: the std of every one-step delta in the design's validation data.
+
+        All valid transitions are used, not only the sampled windows: some
+        dimensions (a car's pitch and vertical speed) barely move except in
+        rare bumps, and a std estimated from a few hundred windows can be 10x
+        too small, which lets those dimensions swamp the error.
+        """
+        if name not in self._val_scales:
+            data = self.val_data[name]
+            ep, t = data.window_starts(1)
+            batch = make_batch(self.model.catalog, self.val_data, [name], [data.windows(ep, t, 1)])
+            stats = normalisation_stats(self.model.catalog, batch.states, batch.actions)
+            self._val_scales[name] = {
+                t: (stats[t]["out_std"] if t in stats else torch.ones(1)).clamp_min(1e-6)
+                for t in self.model.catalog.names
+            }
+        return self._val_scales[name]
 
     def _design_slice(self, batch: Batch, g: int, name: str) -> Batch:
         graph = batch.graph
