@@ -25,7 +25,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-__all__ = ["RunDir", "atomic_write_bytes", "atomic_write_text", "atomic_path"]
+__all__ = ["RunDir", "atomic_write_bytes", "atomic_write_text", "atomic_path", "PLOT_KEYS"]
+
+PLOT_KEYS = ("model_val_error", "model_val_baseline", "mpc_metric", "bc_val_u_mse", "policy_metric_train")
+"""The metrics drawn in metrics.png when present (else every numeric column)."""
 
 
 @contextmanager
@@ -133,7 +136,8 @@ class RunDir:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        series = [k for k in keys if k != "iteration" and all(_is_float(r.get(k, "")) for r in rows)]
+        numeric = [k for k in keys if k != "iteration" and all(_is_float(r.get(k, "")) for r in rows)]
+        series = [k for k in PLOT_KEYS if k in numeric] or numeric
         if not series:
             return
         fig, axes = plt.subplots(1, len(series), figsize=(3.2 * len(series), 3.0), squeeze=False)
