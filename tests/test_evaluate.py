@@ -116,3 +116,28 @@ def test_eval_command_prints_json_and_writes_reports(tmp_path: Path) -> None:
     bad = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(tmp_path / "nope")],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "manifest.json is missing" in bad.stderr
+
+
+def test_shipped_policy_is_complete_and_runs() -> None:
+    """The committed checkpoint: small, trained on the 12 designs, its evaluation and provenance recorded."""
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from modules_hw.design import training_designs
+    from policy import layouts
+    from policy.runtime import PolicyRunner
+
+    root = Path(__file__).resolve().parents[1] / "robotd" / "assets" / "policy"
+    size = sum(p.stat().st_size for p in root.iterdir())
+    assert size < 20e6
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["kind"] == "policy" and manifest["arch"] == "gnn" and manifest["trained"] is True
+    assert manifest["designs"] == training_designs()
+    assert manifest["goal_limits"] == {"max_speed": 0.314, "max_yaw_rate": 1.1}
+    assert len(manifest["git_commit"]) == 40 and manifest["train_config"]["iterations"] >= 1
+    ev = manifest["evaluation"]
+    assert set(training_designs()) <= set(ev["designs"]) and "train" in ev["means"]
+    in_dims = layouts.policy_in_dims(DEFAULT_CATALOG)
+    for name in ("llllll", "wnwwnw", "lllllw"):
+        design = Design.from_name(name)
+        runner = PolicyRunner.from_checkpoint(root, design)
+        outs = runner.act([np.zeros(in_dims[m.type]) for m in design.modules])
+        assert all(np.isfinite(o).all() for o in outs)
