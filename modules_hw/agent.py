@@ -21,18 +21,20 @@ import threading
 import time
 from collections.abc import Callable
 from types import TracebackType
+from typing import Any
 
 import zenoh
 
 from modules_hw.catalog import Catalog
 from modules_hw.descriptor import Descriptor
 from modules_hw.design import Design
+from modules_hw.imu_can import DEFAULT_IMU_NODE_ID
 
 __all__ = ["info_key", "token_key", "ModuleAgent", "EmulatedModules", "descriptors_for"]
 
 log = logging.getLogger(__name__)
 
-BODY_IMU_NODE_ID = 63
+BODY_IMU_NODE_ID = DEFAULT_IMU_NODE_ID
 """CAN node id of the body's IMU in emulated designs."""
 
 
@@ -80,7 +82,7 @@ def descriptors_for(design: Design, robot: str, bus: str = "can0") -> list[Descr
     catalog: Catalog = design.catalog
     uids: dict[str, str] = {}
     out: list[Descriptor] = []
-    next_node = 1
+    transports = sequential_transports(design, bus, 1, BODY_IMU_NODE_ID)
     for m in design.modules:
         mtype = catalog[m.type]
         if m.parent is None:
@@ -91,13 +93,8 @@ def descriptors_for(design: Design, robot: str, bus: str = "can0") -> list[Descr
             prefix = "" if parent_uid == uids[design.root.uid] else f"{parent_uid}."
             uid = f"{prefix}{mtype.name}-p{m.port}"
         uids[m.uid] = uid
-        can: dict[str, object] = {"bus": bus}
-        if mtype.num_joints:
-            can["node_ids"] = list(range(next_node, next_node + mtype.num_joints))
-            next_node += mtype.num_joints
-        if mtype.has_imu:
-            can["imu_node_id"] = BODY_IMU_NODE_ID
-        out.append(Descriptor(uid, mtype.name, robot, parent_uid, m.port, {"can": can}, "0.1.0"))
+        transport = transports.get(m.uid, {"can": {"bus": bus}})
+        out.append(Descriptor(uid, mtype.name, robot, parent_uid, m.port, transport, "0.1.0"))
     return out
 
 
@@ -182,3 +179,23 @@ class EmulatedModules:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+def sequential_transports(design: Design, bus: str, first_node_id: int = 1,
+                          imu_node_id: int = DEFAULT_IMU_NODE_ID) -> dict[str, dict[str, Any]]:
+    """Descriptor transport dicts with node ids numbered in joint order from ``first_node_id``."""
+    out: dict[str, dict[str, Any]] = {}
+    node = first_node_id
+    for m in design.modules:
+        mtype = design.catalog[m.type]
+        addr: dict[str, Any] = {"bus": bus}
+        if mtype.joints:
+            addr["node_ids"] = list(range(node, node + mtype.num_joints))
+            node += mtype.num_joints
+        if mtype.has_imu:
+            addr["imu_node_id"] = imu_node_id
+        if mtype.joints or mtype.has_imu:
+            out[m.uid] = {"can": addr}
+    if node - 1 >= imu_node_id:
+        raise ValueError(f"{node - first_node_id} joints do not fit below the IMU's node id {imu_node_id}")
+    return out

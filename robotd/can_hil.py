@@ -34,6 +34,7 @@ import numpy as np
 
 from calib.record import ImuCalibration, JointCalibration, ModuleCalibration
 from calib.store import CalibrationStore
+from modules_hw.agent import sequential_transports
 from modules_hw.backend import BackendFault, JointCommand
 from modules_hw.design import Design
 from modules_hw.imu_can import DEFAULT_IMU_NODE_ID
@@ -108,26 +109,6 @@ class BulletPlant:
 
     def close(self) -> None:
         self.env.close()
-
-
-def sequential_transports(design: Design, bus: str, first_node_id: int = 1,
-                          imu_node_id: int = DEFAULT_IMU_NODE_ID) -> dict[str, dict[str, Any]]:
-    """Descriptor transport dicts with node ids numbered in joint order from ``first_node_id``."""
-    out: dict[str, dict[str, Any]] = {}
-    node = first_node_id
-    for m in design.modules:
-        mtype = design.catalog[m.type]
-        addr: dict[str, Any] = {"bus": bus}
-        if mtype.joints:
-            addr["node_ids"] = list(range(node, node + mtype.num_joints))
-            node += mtype.num_joints
-        if mtype.has_imu:
-            addr["imu_node_id"] = imu_node_id
-        if mtype.joints or mtype.has_imu:
-            out[m.uid] = {"can": addr}
-    if node - 1 >= imu_node_id:
-        raise ValueError(f"{node - first_node_id} joints do not fit below the IMU's node id {imu_node_id}")
-    return out
 
 
 def hardware_mechanics(design: Design, config: HilConfig) -> list[AxisMechanics]:
