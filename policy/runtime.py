@@ -3,7 +3,11 @@
 :class:`PolicyRunner` binds the shared weights to one design: it precomputes
 the design's graph indices and preallocated per-type input tensors, so a
 control tick only copies the per-module inputs in, runs the network under
-``torch.inference_mode`` and copies the means out. The same weights serve
+``torch.inference_mode`` and copies the means out. For a GNN checkpoint the
+design's forward pass is a precomputed static plan (:class:`DesignPlan`):
+the module types present are stacked and zero-padded to one width, so each
+layer is one batched matmul over all types and the incoming messages one
+gather, about half the tensor operations of a per-type pass. The same weights serve
 every design (:meth:`PolicyRunner.for_design`), zero-shot for designs never
 trained on.
 """
@@ -25,7 +29,7 @@ from policy.gnn import ModularGNN
 from policy.goals import GoalLimits
 from policy.graph import GraphBatch
 
-__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError"]
+__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "FrozenGNN", "DesignPlan"]
 
 
 class PolicyOutputError(RobotdError, RuntimeError):
@@ -67,8 +71,8 @@ def _run(layers: Layers, x: torch.Tensor) -> torch.Tensor:
 class FrozenGNN:
     """Inference-only copy of a :class:`ModularGNN` (weights snapshot, pre-transposed for addmm).
 
-    Gives the same means as the module's forward at about half the cost for
-    one graph; used by :class:`PolicyRunner` for GNN checkpoints.
+    Gives the same means as the module's forward at about half the cost, for
+    any batch of graphs (:class:`DesignPlan` is the faster one-graph path).
     """
 
     def __init__(self, gnn: ModularGNN) -> None:
@@ -107,6 +111,121 @@ class FrozenGNN:
         return out
 
 
+Stacked = list[tuple[torch.Tensor, torch.Tensor]]
+"""Per layer: (weights [T, in, out], bias [T, 1, out]), zero-padded over the stacked types."""
+
+
+def _stack(per_type: Sequence[Layers], in_width: int | None = None, out_width: int | None = None) -> Stacked:
+    """Stack equally deep layer lists of several types, zero-padding the first input and last output widths."""
+    depth = len(per_type[0])
+    out: Stacked = []
+    for i in range(depth):
+        rows = max(layers[i][0].shape[0] for layers in per_type) if in_width is None or i > 0 else in_width
+        cols = max(layers[i][0].shape[1] for layers in per_type)
+        if out_width is not None and i == depth - 1:
+            cols = out_width
+        w = torch.zeros(len(per_type), rows, cols)
+        b = torch.zeros(len(per_type), 1, cols)
+        for k, layers in enumerate(per_type):
+            wt, bias = layers[i]
+            w[k, : wt.shape[0], : wt.shape[1]] = wt
+            b[k, 0, : bias.shape[0]] = bias
+        out.append((w, b))
+    return out
+
+
+def _run_stacked(layers: Stacked, x: torch.Tensor) -> torch.Tensor:
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        x = torch.baddbmm(b, x, w)
+        if i < last:
+            x = torch.relu_(x)
+    return x
+
+
+class DesignPlan:
+    """Static inference plan of a :class:`ModularGNN` for one graph of one design.
+
+    The T module types present are stacked ([T, R, ...], R the most modules
+    of one type, padded rows and columns zero): every layer of every type is
+    one ``baddbmm``, the messages of all ports one gather with precomputed
+    indices from a preallocated buffer that ends in the zero slot, the first
+    update skips the (zero) LSTM state. Padding only adds exact zeros, so the
+    means equal the module's forward up to float rounding. ``inputs`` is the
+    preallocated [T, R, in] input buffer the caller writes into.
+    """
+
+    def __init__(self, gnn: ModularGNN, graph: GraphBatch) -> None:
+        if graph.num_graphs != 1:
+            raise ValueError("a DesignPlan runs one graph")
+        cfg = self.config = gnn.config
+        self.types = [t for t in gnn.catalog.names if graph.num_modules[t] > 0]
+        self.rows = {t: graph.num_modules[t] for t in self.types}
+        n_types, n_rows = len(self.types), max(self.rows.values())
+        ports = max(graph.num_ports[t] for t in self.types)
+        m, k = cfg.message, cfg.lstm_hidden
+        self.inputs = torch.zeros(n_types, n_rows, max(gnn.in_dims[t] for t in self.types))
+        nets = [gnn.net(t) for t in self.types]
+        self.inp = _stack([_frozen(n.inp) for n in nets], in_width=self.inputs.shape[-1])
+        self.msg = _stack([_frozen(n.msg) for n in nets], out_width=ports * m)
+        # cell input [incoming (ports * m, padded), x, h]: move each type's x and h rows behind the padding
+        cells = []
+        for t, n in zip(self.types, nets, strict=True):
+            wt, b = _frozen(n.cell)[0]
+            width = graph.num_ports[t] * m
+            full = torch.zeros(ports * m + cfg.internal + k, 4 * k)
+            full[:width] = wt[:width]
+            full[ports * m :] = wt[width:]
+            cells.append([(full, b)])
+        self.cell = _stack(cells)[0]
+        no_h = self.cell[0][:, : ports * m + cfg.internal].contiguous()
+        self.cell_first = (no_h, self.cell[1])
+        self.upd = _stack([_frozen(n.update) for n in nets])
+        self.out_types = [t for t in self.types if gnn.net(t).out is not None and gnn.out_dims[t] > 0]
+        self.out_index = torch.tensor([self.types.index(t) for t in self.out_types], dtype=torch.long)
+        self.all_out = len(self.out_types) == n_types
+        self.out = (_stack([_output_layers(gnn, t) for t in self.out_types]) if self.out_types else [])
+        # message buffer: slot (type, row, port) at (type * R + row) * ports + port, then the zero slot
+        self.msg_buf = torch.zeros(n_types * n_rows * ports + 1, m)
+        self.msg_view = self.msg_buf[:-1].view(n_types, n_rows, ports * m)
+        plan_slot = np.full(graph.num_slots + 1, n_types * n_rows * ports, dtype=np.int64)
+        for ti, t in enumerate(self.types):
+            p_t = graph.num_ports[t]
+            r, p = np.meshgrid(np.arange(self.rows[t]), np.arange(p_t), indexing="ij")
+            plan_slot[graph.slot_offset[t] + r * p_t + p] = (ti * n_rows + r) * ports + p
+        gather = np.full((n_types, n_rows, ports), n_types * n_rows * ports, dtype=np.int64)
+        for ti, t in enumerate(self.types):
+            src = graph.incoming_src[t].numpy().reshape(self.rows[t], graph.num_ports[t])
+            gather[ti, : self.rows[t], : graph.num_ports[t]] = plan_slot[src]
+        self.gather = torch.from_numpy(gather.reshape(-1))
+        self.shape = (n_types, n_rows, ports * m)
+
+    def __call__(self) -> torch.Tensor | None:
+        """Means [T_out, R, out] of the types with outputs (row r of type t: module of rank r), None if none."""
+        k = self.config.lstm_hidden
+        x = _run_stacked(self.inp, self.inputs)
+        h = c = x  # replaced in the first step (state starts at zero)
+        for step in range(self.config.n_int):
+            w, b = self.msg[0]
+            torch.baddbmm(b, x, w, out=self.msg_view).tanh_()
+            incoming = self.msg_buf.index_select(0, self.gather).view(self.shape)
+            if step == 0:
+                gates = torch.baddbmm(self.cell_first[1], torch.cat([incoming, x], dim=-1), self.cell_first[0])
+            else:
+                gates = torch.baddbmm(self.cell[1], torch.cat([incoming, x, h], dim=-1), self.cell[0])
+            sig = torch.sigmoid(gates)
+            g = torch.tanh(gates[..., 2 * k : 3 * k])
+            if step == 0:
+                c = sig[..., :k] * g
+            else:
+                c = torch.addcmul(sig[..., k : 2 * k] * c, sig[..., :k], g)
+            h = sig[..., 3 * k :] * torch.tanh(c)
+            x = x + _run_stacked(self.upd, h)
+        if not self.out:
+            return None
+        return _run_stacked(self.out, x if self.all_out else x.index_select(0, self.out_index))
+
+
 class PolicyRunner:
     """One policy instance for one design (see the module docstring).
 
@@ -122,7 +241,6 @@ class PolicyRunner:
         self.dt = float(manifest.get("dt", 1.0 / 12.0))
         self.goal_limits: dict[str, float] = dict(manifest.get("goal_limits", {}))
         self.design = design
-        self._fast = FrozenGNN(net) if isinstance(net, ModularGNN) else None
         self._in_dims = {t: int(v) for t, v in manifest["in_dims"].items()}
         self._out_dims = {t: int(v) for t, v in manifest["out_dims"].items()}
         if design is not None:
@@ -156,6 +274,14 @@ class PolicyRunner:
         self._views = {t: x.numpy() for t, x in self._inputs.items()}
         tpl = self._graph.templates[0]
         self._rows = [(m.type, int(tpl.rank[i])) for i, m in enumerate(design.modules)]
+        self._plan = None
+        if isinstance(self.net, ModularGNN):
+            plan = self._plan = DesignPlan(self.net, self._graph)
+            # per module: a view into the plan's input buffer, and where its means come out
+            buf = plan.inputs.numpy()
+            self._slots = [buf[plan.types.index(t), r, : self._in_dims[t]] for t, r in self._rows]
+            self._out_at = [(plan.out_types.index(t), r, self._out_dims[t]) if t in plan.out_types else None
+                            for t, r in self._rows]
 
     def act(self, inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Per-module inputs (design order, :func:`policy.layouts.policy_inputs`) -> mean outputs.
@@ -168,18 +294,36 @@ class PolicyRunner:
             raise PolicyInputError("this PolicyRunner holds weights only: bind a design with for_design(design)")
         if len(inputs) != len(self._rows):
             raise PolicyInputError(f"{self.design.label()} has {len(self._rows)} modules, got {len(inputs)} inputs")
+        if self._plan is not None:
+            return self._act_plan(inputs)
         try:
             for (t, r), x in zip(self._rows, inputs, strict=True):
                 self._views[t][r] = x
         except ValueError as exc:
             raise PolicyInputError(f"policy input of the wrong size for {self.design.label()}: {exc}") from exc
         with torch.inference_mode():
-            if self._fast is not None:
-                means = {t: v.numpy() for t, v in self._fast(self._graph, self._inputs).items()}
-            else:
-                means = {t: v[0].numpy() for t, v in self.net(self._graph, self._inputs).items()}
+            means = {t: v[0].numpy() for t, v in self.net(self._graph, self._inputs).items()}
         result = [means[t][r].copy() for t, r in self._rows]
-        if not all(np.isfinite(v).all() for v in means.values()):
+        return self._checked(result, all(np.isfinite(v).all() for v in means.values()))
+
+    def _act_plan(self, inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
+        assert self._plan is not None and self.design is not None
+        try:
+            for view, x in zip(self._slots, inputs, strict=True):
+                view[...] = x
+        except ValueError as exc:
+            raise PolicyInputError(f"policy input of the wrong size for {self.design.label()}: {exc}") from exc
+        with torch.inference_mode():
+            out = self._plan()
+        means = None if out is None else out.numpy()
+        empty = np.zeros(0, dtype=np.float32)
+        result = [empty.copy() if at is None or means is None else means[at[0], at[1], : at[2]].copy()
+                  for at in self._out_at]
+        return self._checked(result, means is None or bool(np.isfinite(np.concatenate(result)).all()))
+
+    def _checked(self, result: list[np.ndarray], finite: bool) -> list[np.ndarray]:
+        assert self.design is not None
+        if not finite:
             bad = [m.uid for y, m in zip(result, self.design.modules, strict=True) if not np.isfinite(y).all()]
             raise PolicyOutputError(f"non-finite policy output for module(s) {', '.join(bad)} of "
                                     f"{self.design.label()}; the commands were not sent")

@@ -87,3 +87,17 @@ def test_unknown_module_type_is_refused_by_name() -> None:
     runner.for_design(Design.from_name("llllll"))
     with pytest.raises(CheckpointError, match="'wheel'"):
         runner.for_design(Design.from_name("wnwwnw"))
+
+
+def test_shipped_policy_plan_matches_the_module_forward() -> None:
+    """The static per-design plan gives the shipped weights' module outputs within 1e-5 on every design kind."""
+    root = Path(__file__).resolve().parents[1] / "robotd" / "assets" / "policy"
+    net, manifest = load_checkpoint(root, kind="policy")
+    base = PolicyRunner.from_checkpoint((net, manifest))
+    for name in all_designs()[::7] + ["llllll", "wnwwnw", "lllllw"]:
+        design = Design.from_name(name)
+        runner = base.for_design(design)
+        for seed in range(3):
+            inputs = _inputs(design, seed)
+            for a, b in zip(runner.act(inputs), _reference(net, runner, inputs), strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
