@@ -135,6 +135,7 @@ class Controller:
         self._goal_rejections = 0
         self._last_rejection_event = -math.inf
         self._limits = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+        self._split: list[tuple[Any, list[int], np.ndarray]] = []
         self.warmup_s = 0.0
         """How long the policy's warm-up forward for the latest design took [s]."""
 
@@ -234,6 +235,7 @@ class Controller:
         self._obs = ObservationBuilder(design)
         lower, upper, vmax, effort = layouts.joint_limits(design)
         self._limits = (lower, upper, vmax * self.settings.velocity_scale, effort * self.settings.torque_scale)
+        self._split = _split_groups(design)
         if self.state == State.SAFE_STOP:
             return  # stays latched; reset configures the backend
         if self._configure(design, transports):
@@ -369,18 +371,32 @@ class Controller:
     def _to_command(self, outputs: list[np.ndarray], position: np.ndarray) -> JointCommand | None:
         """Policy outputs -> joint command clamped to vmax / effort; no push past a position limit."""
         assert self.design is not None
-        vels, taus = [np.zeros(0)], [np.zeros(0)]
-        for node, out in zip(self.design.modules, outputs, strict=True):
-            if not np.all(np.isfinite(out)):
-                return None
-            v, t = layouts.split_policy_output(self.design.catalog[node.type], out)
-            vels.append(v)
-            taus.append(t)
+        if not np.isfinite(np.concatenate(outputs)).all():
+            return None
+        n = self.design.num_joints
+        vel, tau = np.empty(n), np.empty(n)
+        for mtype, members, joints in self._split:  # one call per module type, its modules stacked
+            v, t = layouts.split_policy_output(mtype, np.stack([outputs[i] for i in members]))
+            vel[joints] = v.ravel()
+            tau[joints] = t.ravel()
         lower, upper, vmax, effort = self._limits
-        vel = np.clip(np.concatenate(vels), -vmax, vmax)
-        vel = np.where(((position >= upper) & (vel > 0)) | ((position <= lower) & (vel < 0)), 0.0, vel)
-        tau = np.clip(np.concatenate(taus), -effort, effort)
+        np.clip(vel, -vmax, vmax, out=vel)
+        vel[((position >= upper) & (vel > 0)) | ((position <= lower) & (vel < 0))] = 0.0
+        np.clip(tau, -effort, effort, out=tau)
         return JointCommand(vel, tau)
+
+
+def _split_groups(design: Design) -> list[tuple[Any, list[int], np.ndarray]]:
+    """Per module type with joints: the type, its modules' indices (design order) and their joints' indices."""
+    starts = np.cumsum([0] + [design.catalog[m.type].num_joints for m in design.modules])
+    groups: dict[str, tuple[Any, list[int], list[int]]] = {}
+    for i, node in enumerate(design.modules):
+        mtype = design.catalog[node.type]
+        if mtype.num_joints:
+            entry = groups.setdefault(node.type, (mtype, [], []))
+            entry[1].append(i)
+            entry[2].extend(range(starts[i], starts[i + 1]))
+    return [(mtype, members, np.array(joints, dtype=int)) for mtype, members, joints in groups.values()]
 
 
 def _finite(fb: Feedback) -> bool:

@@ -12,8 +12,6 @@ Goals arrive as body velocities (vx, vy, wz in the yaw-aligned frame);
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from modules_hw.backend import Feedback
@@ -22,6 +20,7 @@ from policy import layouts
 from policy.goals import GoalLimits, velocity_to_displacement
 
 __all__ = ["goal_to_displacement", "ObservationBuilder"]
+
 
 def goal_to_displacement(velocity: np.ndarray, limits: GoalLimits) -> np.ndarray:
     """Goal velocity (vx [m/s], vy [m/s], wz [rad/s]) -> policy goal (dx [m], dy [m], dyaw [rad]).
@@ -37,30 +36,37 @@ def goal_to_displacement(velocity: np.ndarray, limits: GoalLimits) -> np.ndarray
     return velocity_to_displacement(np.asarray(velocity, dtype=float), limits)
 
 
-@dataclass(frozen=True)
-class _Slot:
-    """Where one module's entries sit in the design's joint arrays."""
-
-    joints: slice
-    angles: np.ndarray
-    """Indices (into the design's joint arrays) of the module's non-continuous joints."""
-    is_root: bool
-
-
 class ObservationBuilder:
-    """Builds the per-module policy inputs of one design from a Feedback."""
+    """Builds the per-module policy inputs of one design from a Feedback.
+
+    The limbs' inputs are gathered with one index into ``[position, velocity]``
+    for the whole design (indices worked out once per design) and split per
+    module, so a tick costs a few array operations whatever the design's size.
+    """
 
     def __init__(self, design: Design) -> None:
         self.design = design
-        self._slots: list[_Slot] = []
         start = 0
-        for node in design.modules:
+        gather: list[int] = []
+        ends: list[int] = []
+        roots: list[int] = []
+        num_joints = sum(design.catalog[node.type].num_joints for node in design.modules)
+        for i, node in enumerate(design.modules):
             mtype = design.catalog[node.type]
             n = mtype.num_joints
-            angles = np.array([start + i for i, j in enumerate(mtype.joints) if not j.continuous], dtype=int)
-            self._slots.append(_Slot(slice(start, start + n), angles, mtype.floating_base))
+            if mtype.floating_base:
+                roots.append(i)
+            else:
+                # angles of the non-continuous joints, then every joint's velocity
+                gather += [start + k for k, j in enumerate(mtype.joints) if not j.continuous]
+                gather += [num_joints + start + k for k in range(n)]
+                ends.append(len(gather))
             start += n
-        self.num_joints = start
+        self.num_joints = num_joints
+        self._gather = np.array(gather, dtype=int)
+        self._ends = ends[:-1]
+        self._limbs = len(ends)
+        self._roots = roots
 
     def build(self, feedback: Feedback, goal_displacement: np.ndarray) -> list[np.ndarray]:
         """Policy inputs per module, in design order."""
@@ -69,13 +75,12 @@ class ObservationBuilder:
                 f"feedback has {feedback.position.shape} joints, design {self.design.label()} has {self.num_joints}"
             )
         rpy, gyro = np.asarray(feedback.imu.rpy, float), np.asarray(feedback.imu.gyro, float)
-        rates = layouts.gyro_to_yaw_frame(rpy, gyro)
-        out: list[np.ndarray] = []
-        for slot in self._slots:
-            if slot.is_root:
-                out.append(layouts.root_policy_input(rpy, rates, goal_displacement))
-            else:
-                out.append(np.concatenate([feedback.position[slot.angles], feedback.velocity[slot.joints]]))
+        limbs = np.concatenate([feedback.position, feedback.velocity])[self._gather]
+        out: list[np.ndarray] = np.split(limbs, self._ends) if self._limbs else []
+        if self._roots:
+            root = layouts.root_policy_input(rpy, layouts.gyro_to_yaw_frame(rpy, gyro), goal_displacement)
+            for i in self._roots:
+                out.insert(i, root.copy() if len(self._roots) > 1 else root)
         return out
 
     def is_finite(self, inputs: list[np.ndarray]) -> bool:

@@ -240,3 +240,62 @@ def test_timing_counts_deadline_misses() -> None:
     summary = ctl.timing.summary()
     assert summary["ticks"] == 2 and summary["deadline_misses"] == 1
     assert summary["work_p99_ms"] > 0
+
+
+def test_commands_follow_each_modules_outputs_in_a_mixed_design() -> None:
+    """Per joint: the module's own output through ``split_policy_output``, clamped; none pushes past a limit."""
+    from policy import layouts
+
+    design = Design.from_name("lnwwnl")  # leg, wheel, wheel, leg: module types interleaved
+    rng = np.random.default_rng(3)
+    outputs = [rng.normal(scale=2.0, size=2 * design.catalog[m.type].num_joints) for m in design.modules]
+    ctl, _, _, _ = make("lnwwnl", velocity_scale=0.6, torque_scale=0.3)
+    lower, upper, vmax, effort = layouts.joint_limits(design)
+    position = np.where(rng.random(design.num_joints) < 0.3, upper + 0.1, 0.5 * (lower + upper))
+    command = ctl._to_command(outputs, position)
+    assert command is not None
+    start = 0
+    for node, out in zip(design.modules, outputs, strict=True):
+        mtype = design.catalog[node.type]
+        v, t = layouts.split_policy_output(mtype, out)
+        joints = slice(start, start + mtype.num_joints)
+        start += mtype.num_joints
+        v = np.clip(v, -0.6 * vmax[joints], 0.6 * vmax[joints])
+        v = np.where((position[joints] >= upper[joints]) & (v > 0), 0.0, v)
+        np.testing.assert_array_equal(command.velocity[joints], v, err_msg=node.uid)
+        np.testing.assert_array_equal(command.torque[joints], np.clip(t, -0.3 * effort[joints], 0.3 * effort[joints]))
+    assert np.any(command.velocity == 0.0) and np.any(command.velocity != 0.0)
+    outputs[2][0] = np.inf
+    assert ctl._to_command(outputs, position) is None
+
+
+def test_observation_per_module_in_a_mixed_design() -> None:
+    """Root: roll, pitch, yaw-frame rates, goal; limbs: angles of non-continuous joints, then velocities."""
+    import dataclasses
+
+    from modules_hw.backend import Feedback
+    from policy import layouts
+    from robotd.observation import ObservationBuilder
+
+    rng = np.random.default_rng(4)
+    for name in ("lnwwnl", "llllll", "wnwwnw", "nnnnnn"):
+        design = Design.from_name(name)
+        backend = FakeBackend()
+        backend.configure(design)
+        fb: Feedback = backend.read()
+        n = design.num_joints
+        fb = dataclasses.replace(fb, position=rng.normal(size=n), velocity=rng.normal(size=n))
+        goal = rng.normal(size=3)
+        inputs = ObservationBuilder(design).build(fb, goal)
+        assert len(inputs) == len(design.modules)
+        start = 0
+        for node, x in zip(design.modules, inputs, strict=True):
+            mtype = design.catalog[node.type]
+            if mtype.floating_base:
+                rates = layouts.gyro_to_yaw_frame(fb.imu.rpy, fb.imu.gyro)
+                np.testing.assert_array_equal(x, layouts.root_policy_input(fb.imu.rpy, rates, goal))
+            else:
+                angles = [start + i for i, j in enumerate(mtype.joints) if not j.continuous]
+                want = np.concatenate([fb.position[angles], fb.velocity[start:start + mtype.num_joints]])
+                np.testing.assert_array_equal(x, want, err_msg=f"{name} {node.uid}")
+            start += mtype.num_joints
