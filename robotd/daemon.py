@@ -9,6 +9,8 @@ promptly without ever blocking a tick on the network. Each tick
 
 ``Daemon.run`` paces ticks to the policy's dt on the monotonic clock;
 tests and the lock-step simulation call ``step`` directly.
+
+During ``step`` the telemetry worker stands back (see :mod:`robotd.telemetry`).
 """
 
 from __future__ import annotations
@@ -207,21 +209,33 @@ class Daemon:
 
     # -- ticks ----------------------------------------------------------------------------
 
-    def step(self, goal: Goal | None = None, lateness: float = 0.0) -> TickRecord:
-        """Service the inbox, optionally take an in-process goal, run one tick, publish its events."""
-        self.service(0.0)
-        if goal is not None:
-            self.controller.set_goal(goal)
-        record = self.controller.tick(lateness)
-        every = self.settings.poses_every
-        if self.telemetry is not None and every and record.tick % every == 0 and record.feedback is not None:
-            boxes = sim_link_boxes(self.controller.backend)
-            if boxes is not None:
-                self.telemetry.submit(boxes)
-        self._flush_events()
-        if time.monotonic() - self._last_status > self.settings.status_period:
-            self._report_drops()
-            self._publish(self._status("periodic"))
+    def step(self, goal: Goal | None = None, lateness: float = 0.0, next_tick: float | None = None) -> TickRecord:
+        """Service the inbox, optionally take an in-process goal, run one tick, publish its events.
+
+        The telemetry worker stands back while this runs; ``next_tick`` (monotonic
+        time the caller will start the next tick, paced loops) lets it stand back
+        just before that too.
+        """
+        telemetry = self.telemetry
+        if telemetry is not None:
+            telemetry.tick_started()
+        try:
+            self.service(0.0)
+            if goal is not None:
+                self.controller.set_goal(goal)
+            record = self.controller.tick(lateness)
+            every = self.settings.poses_every
+            if telemetry is not None and every and record.tick % every == 0 and record.feedback is not None:
+                boxes = sim_link_boxes(self.controller.backend)
+                if boxes is not None:
+                    telemetry.submit(boxes)
+            self._flush_events()
+            if time.monotonic() - self._last_status > self.settings.status_period:
+                self._report_drops()
+                self._publish(self._status("periodic"))
+        finally:
+            if telemetry is not None:
+                telemetry.tick_finished(next_tick)
         return record
 
     def run(self, stop: threading.Event, max_ticks: int | None = None, period: float | None = None) -> None:
@@ -232,7 +246,7 @@ class Daemon:
         try:
             while not stop.is_set() and (max_ticks is None or ticks < max_ticks):
                 lateness = max(0.0, time.monotonic() - deadline)
-                self.step(lateness=lateness)
+                self.step(lateness=lateness, next_tick=deadline + period)
                 ticks += 1
                 deadline += period
                 if time.monotonic() > deadline + period:
@@ -244,6 +258,9 @@ class Daemon:
             self.controller.estop(f"daemon loop stopped by {type(exc).__name__}")
             self._flush_events()
             raise
+        finally:
+            if self.telemetry is not None:
+                self.telemetry.tick_finished()  # no tick due any more: the worker logs freely
 
     # -- events and status ------------------------------------------------------------
 

@@ -28,6 +28,17 @@ queue is full the item is dropped and counted). The worker logs to one
 A module's joints share one entity per quantity (one series per joint) so a
 tick costs a few dozen log calls, not one per joint and quantity.
 
+The worker stands back while the loop works: the loop calls
+:meth:`Telemetry.tick_started` and :meth:`Telemetry.tick_finished` around
+each tick (a paced loop also says when the next tick is due), and the
+worker, which checks before each group of log calls, waits while a tick
+runs or is due within ``quiet_before_tick``. Python's GIL lets one thread
+run Python at a time and hands it over only every few milliseconds, so a
+worker logging during a tick would stretch the tick by up to that much.
+Only when the worker falls behind by more than half its queue (a
+lock-step loop with no gaps between ticks) does it log during ticks, to
+catch up rather than drop.
+
 Timelines: ``tick`` (sequence) and ``time`` (the backend's clock).
 Sinks: a file (``save``), a viewer (``connect``), or a gRPC server (``serve``).
 """
@@ -35,8 +46,10 @@ Sinks: a file (``save``), a viewer (``connect``), or a gRPC server (``serve``).
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,7 +81,13 @@ class TelemetrySettings:
     """Serve the recording over gRPC (viewers connect to the printed URL)."""
     queue_size: int = 256
     """Items held for the worker before new ones are dropped."""
+    quiet_before_tick: float = 0.002
+    """The worker starts no log call this long [s] before a paced tick is due."""
     application_id: str = "robotd"
+
+    def __post_init__(self) -> None:
+        if self.quiet_before_tick < 0:
+            raise ValueError("quiet_before_tick must not be negative")
 
     @property
     def enabled(self) -> bool:
@@ -120,6 +139,13 @@ class Telemetry:
         self._design_label: str | None = None
         self._slices: list[tuple[str, slice]] = []
         self._error: BaseException | None = None
+        self._turn = threading.Condition()
+        self._in_tick = False
+        self._quiet_from = math.inf
+        """Monotonic time from which the worker holds off for the next paced tick."""
+        self._closing = False
+        self.held_s = 0.0
+        """Time the worker has spent standing back for ticks [s]."""
         self._open_sinks()
         self._log_static()
         self._thread.start()
@@ -149,9 +175,49 @@ class Telemetry:
         except queue.Full:
             self.drops += 1
             return False
+        if self._in_tick and self._queue.qsize() == self.settings.queue_size // 2:
+            with self._turn:  # far behind: wake the worker standing back, to catch up
+                self._turn.notify()
         return True
 
+    def tick_started(self) -> None:
+        """The loop starts a tick: the worker starts no log call until :meth:`tick_finished`. Never blocks."""
+        self._in_tick = True
+
+    def tick_finished(self, next_tick: float | None = None) -> None:
+        """The tick is done; ``next_tick``: monotonic time the next one is due (paced loops), None: not known."""
+        quiet_from = math.inf if next_tick is None else next_tick - self.settings.quiet_before_tick
+        with self._turn:
+            self._in_tick = False
+            self._quiet_from = quiet_from
+            self._turn.notify()
+
+    @property
+    def in_tick(self) -> bool:
+        """Whether the loop said a tick is running."""
+        return self._in_tick
+
     # -- worker -----------------------------------------------------------------------
+
+    MAX_HOLD = 1.0
+    """Longest the worker stands back at one time [s] (a loop that stops without saying so cannot stall it)."""
+
+    def _hold(self) -> bool:
+        return (self._in_tick or time.monotonic() >= self._quiet_from) and not self._closing
+
+    def _wait_turn(self) -> None:
+        """Called before each group of log calls: wait while a tick runs or is about to, unless far behind."""
+        if not self._hold():
+            return
+        start = time.monotonic()
+        backlog = self.settings.queue_size // 2  # waiting besides the item in hand: more than half held
+        with self._turn:
+            while self._hold() and self._queue.qsize() < backlog:
+                left = start + self.MAX_HOLD - time.monotonic()
+                if left <= 0:
+                    break
+                self._turn.wait(left)
+        self.held_s += time.monotonic() - start
 
     def _work(self) -> None:
         while True:
@@ -159,6 +225,7 @@ class Telemetry:
             try:
                 if item is None:
                     return
+                self._wait_turn()
                 self._log(item)
                 self.logged += 1
             except Exception as exc:  # reported by close(); the loop must not die silently
@@ -183,6 +250,7 @@ class Telemetry:
         rec.set_time("time", duration=r.time)
         if r.design is not None and r.design.label() != self._design_label:
             self._log_design(r.design)
+            self._wait_turn()
         rec.log("robot/state", rr.Scalars(STATE_CODES[r.state]))
         rec.log("robot/loop/work_ms", rr.Scalars(1e3 * r.work_s))
         rec.log("robot/loop/deadline_misses", rr.Scalars(r.deadline_misses))
@@ -191,6 +259,7 @@ class Telemetry:
         fb = r.feedback
         if fb is None or r.design is None:
             return
+        self._wait_turn()
         for name, value in fb.info.items():
             rec.log(f"robot/backend/{name}", rr.Scalars(float(value)))
         rec.log("robot/body/attitude", rr.Scalars(fb.imu.rpy))
@@ -208,6 +277,7 @@ class Telemetry:
         zeros = np.zeros_like(fb.position)
         columns = (fb.position, fb.velocity, cmd.velocity if cmd else zeros, cmd.torque if cmd else zeros, fb.torque)
         for uid, joints in self._slices:
+            self._wait_turn()
             for field_name, values in zip(_JOINT_FIELDS, columns, strict=True):
                 self.rec.log(f"robot/joints/{uid}/{field_name}", rr.Scalars(values[joints]))
 
@@ -233,6 +303,9 @@ class Telemetry:
 
     def close(self, timeout: float = 10.0) -> None:
         """Drain the queue, flush the sinks; raises if the worker failed."""
+        with self._turn:
+            self._closing = True  # drain without standing back for ticks
+            self._turn.notify()
         if self._thread.is_alive():
             self._queue.put(None)
             self._thread.join(timeout)

@@ -131,3 +131,80 @@ def test_sim_robot_in_3d(tmp_path: Path) -> None:
     assert len(centers) == len(boxes.centers) >= 9  # chassis + 4 wheel modules of 2 links each
     np.testing.assert_allclose(np.array(centers), boxes.centers, atol=1e-5)
     assert 0.1 < boxes.centers[0][2] < 0.5  # the chassis stands above the ground
+
+
+def _wait_logged(telemetry: Telemetry, count: int, timeout: float = 5.0) -> float:
+    start = time.monotonic()
+    while telemetry.logged < count:
+        assert time.monotonic() - start < timeout, f"logged {telemetry.logged} of {count}"
+        time.sleep(0.005)
+    return time.monotonic() - start
+
+
+def test_worker_stands_back_while_a_tick_runs_or_is_due(tmp_path: Path) -> None:
+    telemetry = Telemetry(TelemetrySettings(save=tmp_path / "gate.rrd"))
+    telemetry.tick_started()
+    for i in range(5):
+        assert telemetry.submit(Event("test", f"event {i}"))
+    time.sleep(0.3)
+    assert telemetry.logged == 0  # nothing logged during the tick
+    telemetry.tick_finished()
+    _wait_logged(telemetry, 5)
+    # a paced loop whose next tick is due now: the worker waits for that tick to be done
+    telemetry.tick_started()
+    telemetry.submit(Event("test", "event 5"))
+    telemetry.tick_finished(next_tick=time.monotonic())
+    time.sleep(0.3)
+    assert telemetry.logged == 5
+    telemetry.tick_started()
+    telemetry.tick_finished(next_tick=time.monotonic() + 10.0)
+    _wait_logged(telemetry, 6)
+    telemetry.close()
+    texts = [v[0] for _, v in read_rrd(tmp_path / "gate.rrd")["/robot/events"]["TextLog:text"]]
+    assert texts == [f"event {i}" for i in range(6)]
+
+
+def test_worker_far_behind_logs_during_a_tick_rather_than_drop(tmp_path: Path) -> None:
+    telemetry = Telemetry(TelemetrySettings(save=tmp_path / "behind.rrd", queue_size=8))
+    telemetry.tick_started()
+    for i in range(4):
+        telemetry.submit(Event("test", f"event {i}"))
+    time.sleep(0.3)
+    assert telemetry.logged == 0  # half the queue: still standing back
+    telemetry.submit(Event("test", "event 4"))
+    assert _wait_logged(telemetry, 1, timeout=0.5) < 0.5  # more than half: catches up at once
+    telemetry.tick_finished()
+    telemetry.close()
+    assert telemetry.logged == 5 and telemetry.drops == 0
+
+
+def test_daemon_step_keeps_telemetry_out_of_the_tick(
+    tmp_path: Path, policy: RunnerPolicySource  # noqa: F811
+) -> None:
+    from robotd.backends.fake import FakeBackend
+    from robotd.daemon import Daemon, DaemonSettings
+
+    telemetry = Telemetry(TelemetrySettings(save=tmp_path / "step.rrd"))
+    daemon = Daemon(DaemonSettings(robot="gate"), FakeBackend(), policy, telemetry)  # not opened: no Zenoh needed
+    tick = daemon.controller.tick
+    seen: list[int] = []
+
+    def slow_tick(lateness: float = 0.0) -> TickRecord:
+        before = telemetry.logged
+        for i in range(3):
+            telemetry.submit(Event("test", f"event {i}"))
+        time.sleep(0.3)
+        seen.append(telemetry.logged - before)
+        return tick(lateness)
+
+    daemon.controller.tick = slow_tick  # type: ignore[method-assign]
+    daemon.step()
+    assert seen == [0]  # no log call during the tick
+    _wait_logged(telemetry, 4)  # the three events and the tick
+    # a loop that stops after a tick that left the next one due: the worker is not left waiting for it
+    daemon.controller.tick = tick  # type: ignore[method-assign]
+    daemon.run(__import__("threading").Event(), max_ticks=1, period=0.001)
+    logged = telemetry.logged
+    telemetry.submit(Event("test", "after the loop"))
+    assert _wait_logged(telemetry, logged + 1) < 0.5
+    telemetry.close()
