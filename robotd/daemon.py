@@ -10,12 +10,20 @@ promptly without ever blocking a tick on the network. Each tick
 ``Daemon.run`` paces ticks to the policy's dt on the monotonic clock;
 tests and the lock-step simulation call ``step`` directly.
 
-During ``step`` the telemetry worker stands back (see :mod:`robotd.telemetry`).
+Keeping ticks short and steady: during ``step`` the telemetry worker
+stands back (see :mod:`robotd.telemetry`) and Python's cyclic garbage
+collector is off, so its collections run in the gap after the tick;
+``run`` first freezes everything allocated during set-up (a full
+collection over torch, PyBullet and Zenoh's objects takes tens of
+milliseconds), and can run its thread at a real-time priority
+(``realtime_priority``) so that other processes cannot preempt a tick.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
+import os
 import queue
 import threading
 import time
@@ -60,6 +68,13 @@ class DaemonSettings:
     """Log link poses for the 3D view every this many ticks (sim only; 0: never)."""
     torch_threads: int = 1
     """Threads torch may use (set on open; 1 is fastest and steadiest at batch 1; 0: leave as is)."""
+    realtime_priority: int = 0
+    """SCHED_FIFO priority (1-99) of the loop thread while ``run`` ticks, so other processes cannot
+    preempt a tick (Linux; needs root or CAP_SYS_NICE, else a warning; 0: leave the scheduler as is)."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError("realtime_priority must lie in 0-99 (0: off)")
 
 
 @dataclass(frozen=True)
@@ -219,6 +234,9 @@ class Daemon:
         telemetry = self.telemetry
         if telemetry is not None:
             telemetry.tick_started()
+        collecting = gc.isenabled()
+        if collecting:
+            gc.disable()  # collections wait for the gap after the tick
         try:
             self.service(0.0)
             if goal is not None:
@@ -234,6 +252,8 @@ class Daemon:
                 self._report_drops()
                 self._publish(self._status("periodic"))
         finally:
+            if collecting:
+                gc.enable()
             if telemetry is not None:
                 telemetry.tick_finished(next_tick)
         return record
@@ -241,6 +261,9 @@ class Daemon:
     def run(self, stop: threading.Event, max_ticks: int | None = None, period: float | None = None) -> None:
         """Tick every ``period`` (default: the policy's dt) until ``stop`` is set, servicing the inbox in between."""
         period = period or self.controller.policy_source.dt
+        gc.collect()
+        gc.freeze()  # set-up's objects live on: later collections need not go through them
+        restore = self._realtime()
         deadline = time.monotonic()
         ticks = 0
         try:
@@ -259,8 +282,22 @@ class Daemon:
             self._flush_events()
             raise
         finally:
+            restore()
             if self.telemetry is not None:
                 self.telemetry.tick_finished()  # no tick due any more: the worker logs freely
+
+    def _realtime(self) -> Any:
+        """Put the calling thread on SCHED_FIFO at ``realtime_priority``; return what restores it."""
+        priority = self.settings.realtime_priority
+        if priority <= 0:
+            return lambda: None
+        try:
+            policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (AttributeError, OSError) as exc:  # not Linux, or not allowed
+            log.warning("cannot run the control loop at real-time priority %d: %s", priority, exc)
+            return lambda: None
+        return lambda: os.sched_setscheduler(0, policy, param)
 
     # -- events and status ------------------------------------------------------------
 

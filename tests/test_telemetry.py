@@ -178,32 +178,37 @@ def test_worker_far_behind_logs_during_a_tick_rather_than_drop(tmp_path: Path) -
     assert telemetry.logged == 5 and telemetry.drops == 0
 
 
-def test_daemon_step_keeps_telemetry_out_of_the_tick(
+def test_daemon_step_keeps_telemetry_and_the_collector_out_of_the_tick(
     tmp_path: Path, policy: RunnerPolicySource  # noqa: F811
 ) -> None:
+    import gc
+
     from robotd.backends.fake import FakeBackend
     from robotd.daemon import Daemon, DaemonSettings
 
     telemetry = Telemetry(TelemetrySettings(save=tmp_path / "step.rrd"))
     daemon = Daemon(DaemonSettings(robot="gate"), FakeBackend(), policy, telemetry)  # not opened: no Zenoh needed
     tick = daemon.controller.tick
-    seen: list[int] = []
+    seen: list[tuple[int, bool]] = []
 
     def slow_tick(lateness: float = 0.0) -> TickRecord:
         before = telemetry.logged
         for i in range(3):
             telemetry.submit(Event("test", f"event {i}"))
         time.sleep(0.3)
-        seen.append(telemetry.logged - before)
+        seen.append((telemetry.logged - before, gc.isenabled()))
         return tick(lateness)
 
     daemon.controller.tick = slow_tick  # type: ignore[method-assign]
+    assert gc.isenabled()
     daemon.step()
-    assert seen == [0]  # no log call during the tick
+    assert seen == [(0, False)]  # no log call and no collection during the tick
+    assert gc.isenabled()
     _wait_logged(telemetry, 4)  # the three events and the tick
     # a loop that stops after a tick that left the next one due: the worker is not left waiting for it
     daemon.controller.tick = tick  # type: ignore[method-assign]
     daemon.run(__import__("threading").Event(), max_ticks=1, period=0.001)
+    gc.unfreeze()
     logged = telemetry.logged
     telemetry.submit(Event("test", "after the loop"))
     assert _wait_logged(telemetry, logged + 1) < 0.5
