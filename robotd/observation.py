@@ -39,34 +39,26 @@ def goal_to_displacement(velocity: np.ndarray, limits: GoalLimits) -> np.ndarray
 class ObservationBuilder:
     """Builds the per-module policy inputs of one design from a Feedback.
 
-    The limbs' inputs are gathered with one index into ``[position, velocity]``
-    for the whole design (indices worked out once per design) and split per
-    module, so a tick costs a few array operations whatever the design's size.
+    Each limb's input is one index into ``[position, velocity]`` (worked out
+    once per design), so a tick costs one array operation per module.
     """
 
     def __init__(self, design: Design) -> None:
         self.design = design
+        self.num_joints = sum(design.catalog[node.type].num_joints for node in design.modules)
+        self._index: list[np.ndarray | None] = []
+        """Per module: its entries in ``[position, velocity]`` (None: the root, built from the IMU)."""
         start = 0
-        gather: list[int] = []
-        ends: list[int] = []
-        roots: list[int] = []
-        num_joints = sum(design.catalog[node.type].num_joints for node in design.modules)
-        for i, node in enumerate(design.modules):
+        for node in design.modules:
             mtype = design.catalog[node.type]
             n = mtype.num_joints
             if mtype.floating_base:
-                roots.append(i)
-            else:
-                # angles of the non-continuous joints, then every joint's velocity
-                gather += [start + k for k, j in enumerate(mtype.joints) if not j.continuous]
-                gather += [num_joints + start + k for k in range(n)]
-                ends.append(len(gather))
+                self._index.append(None)
+            else:  # angles of the non-continuous joints, then every joint's velocity
+                angles = [start + k for k, j in enumerate(mtype.joints) if not j.continuous]
+                self._index.append(np.array(angles + [self.num_joints + start + k for k in range(n)], dtype=int))
             start += n
-        self.num_joints = num_joints
-        self._gather = np.array(gather, dtype=int)
-        self._ends = ends[:-1]
-        self._limbs = len(ends)
-        self._roots = roots
+        self._has_root = any(index is None for index in self._index)
 
     def build(self, feedback: Feedback, goal_displacement: np.ndarray) -> list[np.ndarray]:
         """Policy inputs per module, in design order."""
@@ -74,14 +66,12 @@ class ObservationBuilder:
             raise ValueError(
                 f"feedback has {feedback.position.shape} joints, design {self.design.label()} has {self.num_joints}"
             )
-        rpy, gyro = np.asarray(feedback.imu.rpy, float), np.asarray(feedback.imu.gyro, float)
-        limbs = np.concatenate([feedback.position, feedback.velocity])[self._gather]
-        out: list[np.ndarray] = np.split(limbs, self._ends) if self._limbs else []
-        if self._roots:
+        root = None
+        if self._has_root:
+            rpy, gyro = np.asarray(feedback.imu.rpy, float), np.asarray(feedback.imu.gyro, float)
             root = layouts.root_policy_input(rpy, layouts.gyro_to_yaw_frame(rpy, gyro), goal_displacement)
-            for i in self._roots:
-                out.insert(i, root.copy() if len(self._roots) > 1 else root)
-        return out
+        joints = np.concatenate((feedback.position, feedback.velocity))
+        return [joints[index] if index is not None else root.copy() for index in self._index]  # type: ignore[union-attr]
 
     def is_finite(self, inputs: list[np.ndarray]) -> bool:
         return all(bool(np.all(np.isfinite(x))) for x in inputs)
