@@ -401,4 +401,4 @@ def _split_groups(design: Design) -> list[tuple[Any, list[int], np.ndarray]]:
 
 def _finite(fb: Feedback) -> bool:
     arrays = (fb.position, fb.velocity, fb.torque, fb.imu.rpy, fb.imu.gyro)
-    return all(bool(np.all(np.isfinite(a))) for a in arrays)
+    return bool(np.isfinite(np.concatenate(arrays, axis=None)).all())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import pytest
@@ -299,3 +300,29 @@ def test_observation_per_module_in_a_mixed_design() -> None:
                 want = np.concatenate([fb.position[angles], fb.velocity[start:start + mtype.num_joints]])
                 np.testing.assert_array_equal(x, want, err_msg=f"{name} {node.uid}")
             start += mtype.num_joints
+
+
+@pytest.mark.parametrize("field", ["position", "velocity", "torque", "rpy", "gyro"])
+def test_non_finite_feedback_latches_safe_stop(field: str) -> None:
+    import dataclasses
+
+    ctl, backend, _, _ = make()
+    activate(ctl)
+    read = backend.read
+
+    def bad_read():  # type: ignore[no-untyped-def]
+        fb = read()
+        if field in ("rpy", "gyro"):
+            values = np.array(getattr(fb.imu, field), dtype=float)
+            values[-1] = np.nan
+            return dataclasses.replace(fb, imu=dataclasses.replace(fb.imu, **{field: values}))
+        values = np.array(getattr(fb, field), dtype=float)
+        values[0] = np.inf
+        changes: dict[str, Any] = {field: values}
+        return dataclasses.replace(fb, **changes)
+
+    backend.read = bad_read  # type: ignore[method-assign]
+    ctl.set_goal(go())
+    rec = ctl.tick()
+    assert ctl.state == State.SAFE_STOP and rec.command is None
+    assert any("non-finite feedback" in e.message for e in ctl.drain_events())
