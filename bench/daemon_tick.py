@@ -1,11 +1,13 @@
 """Daemon tick latency, CPU share, highest tick rate and discovery latency.
 
     .venv/bin/python bench/daemon_tick.py [--seconds 10] [--ticks 600] [--plot docs/daemon_tick.png]
+                                          [--realtime-priority N]
 
 1. Tick latency of the daemon's own work (read, observations, policy,
-   checks, write, telemetry enqueue) for llllll with telemetry on: on the
-   sim backend with the PyBullet physics (``ModularEnv.advance``) timed
-   apart and subtracted, and on the fake backend (whole tick).
+   checks, write, telemetry enqueue) for llllll with telemetry on, ticks
+   paced by ``Daemon.run`` at the policy's 12 Hz: on the sim backend with
+   the PyBullet physics (``ModularEnv.advance``) timed apart and
+   subtracted, and on the fake backend (whole tick).
 2. CPU share at 12 Hz for ``--seconds`` paced by ``Daemon.run`` (process
    CPU time over wall time, the telemetry worker included), physics apart.
 3. Highest sustainable tick rate: ``Daemon.run`` paced at rising rates on
@@ -44,6 +46,8 @@ from robotd.zenoh_config import ZenohSettings, client_config
 
 DESIGN = Design.from_name("llllll")
 GOAL = Goal(vx=0.2, wz=0.3, enable=True)
+REALTIME_PRIORITY = 0
+"""``DaemonSettings.realtime_priority`` of the benched daemons (``--realtime-priority``)."""
 
 
 class PhysicsTimer:
@@ -73,8 +77,9 @@ class PhysicsTimer:
 def _open(backend_name: str, policy: RunnerPolicySource, tmp: Path, tag: str) -> tuple[Daemon, EmulatedModules]:
     endpoint = f"unixsock-stream/{tmp}/{tag}.sock"
     telemetry = Telemetry(TelemetrySettings(save=tmp / f"{tag}.rrd"))
-    daemon = Daemon(DaemonSettings(robot="bench", zenoh=ZenohSettings(listen=(endpoint,))),
-                    create_backend(backend_name, {}), policy, telemetry)
+    settings = DaemonSettings(robot="bench", zenoh=ZenohSettings(listen=(endpoint,)),
+                              realtime_priority=REALTIME_PRIORITY)
+    daemon = Daemon(settings, create_backend(backend_name, {}), policy, telemetry)
     daemon.open()
     modules = EmulatedModules(descriptors_for(DESIGN, "bench"), lambda: client_config([endpoint], lease_ms=500))
     modules.start()
@@ -103,27 +108,37 @@ def _serve_until(daemon: Daemon, pred: Any, timeout: float) -> float:
 
 
 def tick_latency(policy: RunnerPolicySource, tmp: Path, ticks: int) -> dict[str, Any]:
-    """Per tick: wall time of the controller's work and CPU time of the whole step, physics apart."""
+    """Per tick, paced by ``Daemon.run`` at the policy's rate: wall time of the controller's work and
+    CPU time of the whole step, physics apart."""
     out: dict[str, Any] = {}
     for name in ("sim", "fake"):
         daemon, modules = _open(name, policy, tmp, f"lat-{name}")
         timer = PhysicsTimer(daemon.controller.backend)
         if name == "sim":
             timer.install()
-        wall, cpu = [], []
-        for _ in range(ticks):
-            c0, p0 = time.thread_time(), timer.cpu
-            r: TickRecord = daemon.step(GOAL)
-            cpu.append(time.thread_time() - c0 - (timer.cpu - p0))
-            wall.append(r.work_s - (timer.last if name == "sim" else 0.0))
-            time.sleep(0.002)  # let the telemetry worker run as it would between real ticks
+        wall: list[float] = []
+        cpu: list[float] = []
+        daemon.step = _measured(_with_goal(daemon.step), timer if name == "sim" else None, wall, cpu)  # type: ignore[method-assign]
+        daemon.run(threading.Event(), max_ticks=ticks + 10)
         drops = _close(daemon, modules)
         wall_ms, cpu_ms = 1e3 * np.array(wall[10:]), 1e3 * np.array(cpu[10:])
         out[name] = {"p50": float(np.percentile(wall_ms, 50)), "p99": float(np.percentile(wall_ms, 99)),
                      "cpu_p50": float(np.percentile(cpu_ms, 50)), "cpu_p99": float(np.percentile(cpu_ms, 99)),
                      "max": float(wall_ms.max()), "drops": drops, "samples": wall_ms,
-                     "physics_ms": 1e3 * timer.total / ticks if name == "sim" else 0.0}
+                     "physics_ms": 1e3 * timer.total / len(wall) if name == "sim" else 0.0}
     return out
+
+
+def _measured(step: Any, timer: PhysicsTimer | None, wall: list[float], cpu: list[float]) -> Any:
+    """``step`` recording the controller's wall time and the step's CPU time, physics apart."""
+    def measured(goal: Goal | None = None, lateness: float = 0.0, next_tick: float | None = None) -> TickRecord:
+        c0, p0 = time.thread_time(), timer.cpu if timer else 0.0
+        r: TickRecord = step(goal, lateness, next_tick)
+        cpu.append(time.thread_time() - c0 - ((timer.cpu - p0) if timer else 0.0))
+        wall.append(r.work_s - (timer.last if timer else 0.0))
+        return r
+
+    return measured
 
 
 def cpu_share(policy: RunnerPolicySource, tmp: Path, seconds: float) -> dict[str, float]:
@@ -158,8 +173,9 @@ def cpu_share(policy: RunnerPolicySource, tmp: Path, seconds: float) -> dict[str
 
 
 def _with_goal(step: Any) -> Any:
-    def stepped(goal: Goal | None = None, lateness: float = 0.0) -> TickRecord:
-        return step(GOAL, lateness)  # type: ignore[no-any-return]
+    """``Daemon.step`` given the bench's goal in-process each tick (staleness never zeroes the policy)."""
+    def stepped(goal: Goal | None = None, lateness: float = 0.0, next_tick: float | None = None) -> TickRecord:
+        return step(GOAL, lateness, next_tick)  # type: ignore[no-any-return]
 
     return stepped
 
@@ -283,7 +299,11 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--rate-seconds", type=float, default=2.0, help="seconds per paced rate")
     p.add_argument("--plot", type=Path, default=None)
+    p.add_argument("--realtime-priority", type=int, default=0,
+                   help="SCHED_FIFO priority of the control loop (DaemonSettings.realtime_priority; 0: off)")
     args = p.parse_args()
+    global REALTIME_PRIORITY
+    REALTIME_PRIORITY = args.realtime_priority
     policy = RunnerPolicySource.fresh()
     with tempfile.TemporaryDirectory(prefix="robotd-bench-") as tmp_name:
         tmp = Path(tmp_name)
@@ -315,7 +335,8 @@ def main() -> None:
     if args.plot:
         plot(args.plot, lat)
         print(f"plot: {args.plot}")
-    print(f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+          + (f"; control loop at SCHED_FIFO priority {REALTIME_PRIORITY}" if REALTIME_PRIORITY else ""))
     print(f"daemon_tick_p99_ms: {lat['sim']['p99']:.3f}")
 
 
