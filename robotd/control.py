@@ -136,6 +136,7 @@ class Controller:
         self._last_rejection_event = -math.inf
         self._limits = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
         self._split: list[tuple[Any, list[int], np.ndarray]] = []
+        self._num_joints = 0
         self.warmup_s = 0.0
         """How long the policy's warm-up forward for the latest design took [s]."""
 
@@ -236,6 +237,7 @@ class Controller:
         lower, upper, vmax, effort = layouts.joint_limits(design)
         self._limits = (lower, upper, vmax * self.settings.velocity_scale, effort * self.settings.torque_scale)
         self._split = _split_groups(design)
+        self._num_joints = design.num_joints
         if self.state == State.SAFE_STOP:
             return  # stays latched; reset configures the backend
         if self._configure(design, transports):
@@ -352,9 +354,8 @@ class Controller:
         """The command for this tick (None after a fault) and the goal velocity it used."""
         assert self.design is not None and self._obs is not None and self._policy is not None
         previous, self._prev = self._prev if self._prev is not None else feedback, feedback
-        zero = JointCommand.zeros(self.design.num_joints)
         if self.state != State.ACTIVE or goal is None:
-            return zero, np.zeros(3)
+            return JointCommand.zeros(self._num_joints), np.zeros(3)
         velocity = np.array([goal.vx, goal.vy, goal.wz])
         inputs = self._obs.build(previous, goal_to_displacement(velocity, self.policy_source.limits))
         try:
@@ -373,8 +374,7 @@ class Controller:
         assert self.design is not None
         if not np.isfinite(np.concatenate(outputs)).all():
             return None
-        n = self.design.num_joints
-        vel, tau = np.empty(n), np.empty(n)
+        vel, tau = np.empty(self._num_joints), np.empty(self._num_joints)
         for mtype, members, joints in self._split:  # one call per module type, its modules stacked
             v, t = layouts.split_policy_output(mtype, np.stack([outputs[i] for i in members]))
             vel[joints] = v.ravel()
