@@ -83,8 +83,79 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
+CHUNK_ROWS = 512
+"""Rows per block in :class:`_FusedMLP` (a block's hidden activations stay in a core's L2 cache)."""
+
+
+class _FusedMLP(torch.autograd.Function):
+    """An :func:`mlp` on 2-D inputs as one autograd node with a hand-written backward.
+
+    Same arithmetic as the layer-by-layer ops (``addmm`` then in-place
+    ReLU), run over blocks of :data:`CHUNK_ROWS` rows through all layers
+    (into preallocated activation tensors), so each block's elementwise
+    work and next matmul read it from cache rather than memory; the
+    backward goes block by block too, accumulating the weight gradients
+    with ``addmm_``, applying each ReLU's mask in place and skipping the
+    input gradient when the input needs none. Not for ``torch.func``
+    transforms (:func:`run_mlp` falls back to plain ops there) nor double
+    backward.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, *params: Tensor) -> Tensor:
+        weights, biases = params[0::2], params[1::2]
+        rows, last = x.shape[0], len(weights) - 1
+        acts = [x.new_empty(rows, w.shape[0]) for w in weights]
+        for s in range(0, rows, CHUNK_ROWS):
+            h = x[s : s + CHUNK_ROWS]
+            for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
+                out = acts[i][s : s + CHUNK_ROWS]
+                torch.addmm(b, h, w.t(), out=out)
+                if i < last:
+                    torch.relu_(out)
+                h = out
+        ctx.save_for_backward(x, *acts[:-1], *weights)
+        return acts[-1]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+        saved = ctx.saved_tensors
+        n = len(saved) // 2
+        acts, weights = saved[:n], saved[n:]
+        grad_w = [torch.zeros_like(w) for w in weights]
+        grad_b = [w.new_zeros(w.shape[0]) for w in weights]
+        rows = acts[0].shape[0]
+        grad_x = acts[0].new_empty(acts[0].shape) if ctx.needs_input_grad[0] else None
+        for s in range(0, rows, CHUNK_ROWS):
+            g = grad[s : s + CHUNK_ROWS]
+            for i in reversed(range(n)):
+                a = acts[i][s : s + CHUNK_ROWS]
+                grad_w[i].addmm_(g.t(), a)
+                grad_b[i].add_(g.sum(0))
+                if i > 0:
+                    g = g.mm(weights[i])
+                    torch.ops.aten.threshold_backward.grad_input(g, a, 0, grad_input=g)
+                elif grad_x is not None:
+                    torch.mm(g, weights[0], out=grad_x[s : s + CHUNK_ROWS])
+        return (grad_x, *(t for pair in zip(grad_w, grad_b, strict=True) for t in pair))
+
+
+def _linears(seq: nn.Sequential) -> list[Tensor]:
+    return [p for layer in seq if isinstance(layer, nn.Linear) for p in (layer.weight, layer.bias)]
+
+
 def run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:
-    """Apply an :func:`mlp` with functional calls (skips per-module call overhead at small batch)."""
+    """Apply an :func:`mlp` with functional calls (skips per-module call overhead at small batch).
+
+    When autograd records (and no ``torch.func`` transform is active) a
+    2-D input goes through :class:`_FusedMLP`, one node for the whole MLP.
+    """
+    if x.dim() == 2 and torch.is_grad_enabled() and not torch._C._are_functorch_transforms_active():
+        params = _linears(seq)
+        if x.requires_grad or any(p.requires_grad for p in params):
+            out: Tensor = _FusedMLP.apply(x, *params)
+            return out
     for layer in seq:
         if isinstance(layer, nn.Linear):
             x = F.linear(x, layer.weight, layer.bias)

@@ -9,7 +9,7 @@ import torch
 
 from modules_hw.catalog import DEFAULT_CATALOG as CAT
 from modules_hw.design import TRAINING_DESIGNS, Design, ModuleNode, all_designs
-from policy.gnn import GNNConfig, ModularGNN, loop_forward
+from policy.gnn import CHUNK_ROWS, GNNConfig, ModularGNN, loop_forward, mlp, run_mlp
 from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_out_dims
 
@@ -156,3 +156,44 @@ def test_bad_batches_are_refused() -> None:
         GraphBatch.from_designs([])
     with pytest.raises(ValueError, match="one non-negative count"):
         GraphBatch.from_designs([Design.from_name("llllll")], [1, 2])
+
+
+def _plain_mlp(seq: torch.nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    for layer in seq:
+        x = layer(x)
+    return x
+
+
+@pytest.mark.parametrize("rows", [7, CHUNK_ROWS, 2 * CHUNK_ROWS + 3])
+@pytest.mark.parametrize("input_grad", [False, True])
+def test_fused_mlp_gives_the_plain_layers_values_and_gradients(rows: int, input_grad: bool) -> None:
+    torch.manual_seed(0)
+    seq = mlp(5, 4, 24, 2)
+    x = torch.randn(rows, 5, requires_grad=input_grad)
+    target = torch.randn(rows, 4)
+    params = list(seq.parameters())
+    grads = []
+    for fn in (run_mlp, _plain_mlp):
+        out = fn(seq, x)
+        assert (out.grad_fn is not None and "FusedMLP" in type(out.grad_fn).__name__) == (fn is run_mlp)
+        torch.autograd.backward([out], [target])
+        grads.append([p.grad.clone() for p in params] + ([x.grad.clone()] if input_grad else []))  # type: ignore[union-attr]
+        seq.zero_grad(set_to_none=True)
+        x.grad = None
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_mlp_steps_aside_under_torch_func() -> None:
+    """jvp and vmap over run_mlp use plain ops (the fused node has no forward-mode rule) and agree with autograd."""
+    from torch.func import jacfwd, jacrev, vmap
+
+    torch.manual_seed(0)
+    seq = mlp(3, 2, 16, 2)
+    x = torch.randn(CHUNK_ROWS + 5, 3)
+    fwd = vmap(jacfwd(lambda v: run_mlp(seq, v[None])[0]))(x)
+    rev = vmap(jacrev(lambda v: run_mlp(seq, v[None])[0]))(x)
+    torch.testing.assert_close(fwd, rev, rtol=1e-5, atol=1e-6)
+    xs = x[:4].clone().requires_grad_(True)
+    rows = [torch.autograd.grad(run_mlp(seq, xs)[:, j].sum(), xs)[0] for j in range(2)]
+    torch.testing.assert_close(torch.stack(rows, dim=1), rev[:4], rtol=1e-5, atol=1e-6)
