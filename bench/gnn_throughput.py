@@ -14,15 +14,21 @@ Figures (same run, same weights, same thread count):
 
 All timings of one figure are taken in alternation (vectorised, loop,
 matmul reference, repeat) and the medians reported, so that load from
-other processes on a shared machine hits each alike.
+other processes on a shared machine hits each alike; the load average is
+printed before and after. ``--clock cpu`` times with the process's CPU
+time instead of the wall clock (meaningful at ``--threads 1`` on a machine
+that other processes share: time spent preempted is not counted). The
+last lines compare the figures with the targets (batch 500 at least 70% of
+the matmul rate, batch 32 at least 5x the loop, inference at most 0.5 ms).
 
-Usage: .venv/bin/python bench/gnn_throughput.py [--threads N] [--repeats N]
+Usage: .venv/bin/python bench/gnn_throughput.py [--threads N] [--repeats N] [--clock wall|cpu]
 Last line: ``speedup_b32: value``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -39,17 +45,19 @@ from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_inputs, policy_out_dims
 from policy.runtime import PolicyRunner
 
+CLOCK: Callable[[], float] = time.perf_counter
+
 
 def paired(fns: list[Callable[[], object]], repeats: int) -> list[float]:
-    """Median wall time [s] of each function, timed in alternation so load changes hit all alike."""
+    """Median time [s] of each function (on :data:`CLOCK`), timed in alternation so load changes hit all alike."""
     for fn in fns:
         fn()
     times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
         for fn, ts in zip(fns, times, strict=True):
-            t = time.perf_counter()
+            t = CLOCK()
             fn()
-            ts.append(time.perf_counter() - t)
+            ts.append(CLOCK() - t)
     return [statistics.median(ts) for ts in times]
 
 
@@ -149,16 +157,29 @@ def inference(threads: int, repeats: int) -> tuple[float, float]:
     return tr, tl
 
 
+def _load() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def _met(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per training figure")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall clock (default) or the process's CPU time")
     args = parser.parse_args()
+    global CLOCK
+    CLOCK = time.perf_counter if args.clock == "wall" else time.process_time
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     gnn = ModularGNN(CAT, model_in_dims(CAT), model_out_dims(CAT), GNNConfig())
-    print(f"threads {args.threads}; model GNN {gnn.num_parameters():,} parameters (hidden 350)")
-    speedups = {}
+    print(f"threads {args.threads}; clock {args.clock}; load average {_load()}; "
+          f"model GNN {gnn.num_parameters():,} parameters (hidden 350)")
+    speedups, fraction = {}, 0.0
     for batch in (500, 32):
         work = Workload(gnn, batch)
         diff = check_same(work)
@@ -173,12 +194,17 @@ def main() -> None:
               f"(max output difference {diff:.1e})")
         if batch == 500:
             flops = step_flops(gnn, work.graph)
+            fraction = flops / tv / rate
             print(f"batch 500: {flops / 1e9:.1f} GFLOP per step (matmuls, fwd + bwd); vectorised "
                   f"{flops / tv / 1e9:.1f} GFLOP/s = {flops / tv / rate:.0%} of the matmul rate; "
                   f"loop {flops / tl / 1e9:.1f} GFLOP/s = {flops / tl / rate:.0%}")
     tr, tl = inference(args.threads, args.repeats)
     print(f"inference llllll batch 1 (policy, hidden 250): runner {tr * 1e3:.3f} ms, loop {tl * 1e3:.3f} ms, "
           f"speedup {tl / tr:.2f}x")
+    print(f"load average {_load()}")
+    print(f"targets: batch 500 {fraction:.0%} of the matmul rate (target >= 70%): {_met(fraction >= 0.7)}; "
+          f"batch 32 {speedups[32]:.2f}x the loop (target >= 5x): {_met(speedups[32] >= 5)}; "
+          f"inference {tr * 1e3:.3f} ms (target <= 0.5 ms): {_met(tr <= 0.5e-3)}")
     print(f"speedup_b32: {speedups[32]:.2f}")
 
 
