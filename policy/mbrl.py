@@ -105,7 +105,7 @@ class Loop:
         c = self.cfg.collect
         files = collect(self.names, c.rollouts_per_joint, self.run.path / "data" / "random",
                         workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
-                        show_progress=self.progress)
+                        show_progress=self.progress, knot_every=c.knot_every)
         n = sum(c.rollouts_per_joint * Design.from_name(d).num_joints for d in self.names)
         return {"files": len(files), "rollouts": n, "steps": n * c.steps}
 

@@ -47,6 +47,13 @@ class CollectConfig:
     """Control steps per rollout."""
     workers: int = 0
     """Worker processes (0: all cores)."""
+    knot_every: tuple[int, ...] = (10,)
+    """Spline knot spacings [control steps], cycled over rollouts (the paper: 10 only)."""
+
+    def __post_init__(self) -> None:
+        if not self.knot_every or any(not isinstance(k, int) or isinstance(k, bool) or k < 1
+                                      for k in self.knot_every):
+            raise TrainConfigError(f"collect.knot_every must be positive integers, got {self.knot_every!r}")
 
 
 @dataclass(frozen=True)
@@ -226,7 +233,12 @@ def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
                 raise TrainConfigError(f"{where}: [{name}] must be a table")
             kwargs[name] = _build(type(default), value, f"{where} [{name}]")
         elif isinstance(default, tuple):
-            kwargs[name] = tuple(value) if isinstance(value, list) else tuple(design_set(str(value)))
+            if isinstance(value, list):
+                kwargs[name] = tuple(value)
+            elif isinstance(value, int) and not isinstance(value, bool):
+                kwargs[name] = (value,)
+            else:
+                kwargs[name] = tuple(design_set(str(value)))
         elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
             kwargs[name] = float(value)
         elif type(value) is not type(default):

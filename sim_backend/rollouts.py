@@ -1,7 +1,11 @@
 """Random-rollout collection: the paper's smooth random actions on every design.
 
 Actions: knots every 10 control steps drawn from N(0, 0.75) per joint, a
-natural cubic spline between them, clipped to [-1, 1]. Each design gets
+natural cubic spline between them, clipped to [-1, 1]. ``knot_every`` may
+list several spacings, cycled over the rollout index (e.g. ``(10, 10, 3)``:
+every third rollout has knots every 3 steps); faster actions decorrelate a
+step's action from the velocities already in the state, which the model
+needs to learn what an action does from rest (docs/model_learning.md). Each design gets
 ``rollouts_per_joint x num_joints`` rollouts of T = 100 steps, run in
 worker processes (each keeps its envs between tasks). Every rollout has
 its own seed derived from (seed, design, rollout index), so the data do not
@@ -96,10 +100,11 @@ def _rollout_rng(seed: int, label: str, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(label.encode()), index]))
 
 
-def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100) -> tuple[np.ndarray, ...]:
+def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100, knot_every: int = 10
+            ) -> tuple[np.ndarray, ...]:
     """One random rollout: (states [T+1, S], actions [T, A], torques [T, A], valid [T])."""
     env.reset(seed=int(rng.integers(2**31)))
-    actions = smooth_random_actions(rng, env.num_joints, T)
+    actions = smooth_random_actions(rng, env.num_joints, T, knot_every)
     states = np.empty((T + 1, env.state_dim))
     torques = np.zeros((T, env.num_joints))
     valid = np.zeros(T, dtype=bool)
@@ -131,6 +136,7 @@ class _Task:
     seed: int
     T: int
     start_noise: bool
+    knot_every: tuple[int, ...] = (10,)
 
 
 def _run_task(task: _Task) -> tuple[_Task, tuple[np.ndarray, ...]]:
@@ -140,7 +146,9 @@ def _run_task(task: _Task) -> tuple[_Task, tuple[np.ndarray, ...]]:
         if len(_ENVS) >= _MAX_ENVS:
             _ENVS.pop(next(iter(_ENVS))).close()
         env = _ENVS[key] = ModularEnv(Design.from_json(task.design_json), start_noise=task.start_noise)
-    parts = [rollout(env, _rollout_rng(task.seed, task.label, i), task.T) for i in range(task.start, task.stop)]
+    knots = task.knot_every
+    parts = [rollout(env, _rollout_rng(task.seed, task.label, i), task.T, knots[i % len(knots)])
+             for i in range(task.start, task.stop)]
     arrays = tuple(np.stack([p[k] for p in parts]) for k in range(4))
     return task, tuple(a if a.dtype == bool else a.astype(np.float32) for a in arrays)
 
@@ -167,8 +175,12 @@ def collect(
     T: int = 100,
     show_progress: bool = True,
     start_noise: bool = True,
+    knot_every: int | Sequence[int] = 10,
 ) -> list[Path]:
     """Collect ``rollouts_per_joint x num_joints`` random rollouts per design; return the files written.
+
+    ``knot_every``: spline knot spacing in control steps, or several cycled over
+    the rollout index (module docstring).
 
     ``workers``: processes (default all cores; 1 runs in this process). Workers are
     spawned (not forked, so a caller holding threads, e.g. torch's, is safe); a
@@ -178,9 +190,12 @@ def collect(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ds = [_as_design(d) for d in designs]
+    knots = (knot_every,) if isinstance(knot_every, int) else tuple(knot_every)
+    if not knots or min(knots) < 1:
+        raise ValueError(f"knot_every must be positive control-step counts, got {knot_every!r}")
     nproc = workers or os.cpu_count() or 1
     tasks = [
-        _Task(d.to_json(), d.label(), s, min(s + chunk, n), seed, T, start_noise)
+        _Task(d.to_json(), d.label(), s, min(s + chunk, n), seed, T, start_noise, knots)
         for d in ds
         for n in [rollouts_per_joint * d.num_joints]
         for chunk in [max(1, min(CHUNK, n // (4 * nproc)))]
@@ -194,7 +209,7 @@ def collect(
             bar.update(task.stop - task.start)
             if done:
                 p = pending.pop(task.design_json)
-                written.append(p.save(design_file(out, p.design), _meta(p.design, seed, T, start_noise)))
+                written.append(p.save(design_file(out, p.design), _meta(p.design, seed, T, start_noise, knots)))
                 bar.set_postfix_str(p.design.label()[:20])
     return written
 
@@ -241,7 +256,7 @@ class _Pending:
         return path
 
 
-def _meta(design: Design, seed: int, T: int, start_noise: bool) -> dict[str, Any]:
+def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int, ...] = (10,)) -> dict[str, Any]:
     slices, cfg = state_slices(design), SimConfig()
     joints = [j for m in design.modules for j in design.catalog[m.type].joints]
     return {
@@ -260,6 +275,7 @@ def _meta(design: Design, seed: int, T: int, start_noise: bool) -> dict[str, Any
         "seed": seed,
         "T": T,
         "start_noise": start_noise,
+        "knot_every": list(knots),
         "catalog": design.catalog.to_json(),
         "sim": asdict(SimConfig()),
     }

@@ -124,8 +124,14 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text("[bc]\nsteps = 'many'\n")
     with pytest.raises(TrainConfigError, match="steps must be a int"):
         load_config(bad)
+    bad.write_text("[collect]\nknot_every = [10, 0]\n")
+    with pytest.raises(TrainConfigError, match="knot_every"):
+        load_config(bad)
     with pytest.raises(TrainConfigError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
+    good = tmp_path / "good.toml"
+    good.write_text("[collect]\nknot_every = 3\n")
+    assert load_config(good).collect.knot_every == (3,)
 
 
 def test_shipped_configs_load() -> None:

@@ -99,3 +99,16 @@ def test_cli_collect_writes_and_summarises(tmp_path: Path) -> None:
     bad = subprocess.run([*cmd[:4], "--designs", "xyz", "--out", str(out)], capture_output=True, text=True,
                          timeout=60, check=False)
     assert bad.returncode == 2 and "--designs" in bad.stderr
+
+
+def test_knot_spacings_cycle_over_rollouts_and_are_recorded(tmp_path: Path) -> None:
+    (path,) = collect(["wnwwnw"], 1, tmp_path, workers=1, seed=3, T=30, show_progress=False, knot_every=(10, 2))
+    data = load_rollouts(path)
+    assert data.meta["knot_every"] == [10, 2]
+    change = np.abs(np.diff(data.actions, axis=1)).mean(axis=(1, 2))  # per rollout
+    slow, fast = change[0::2], change[1::2]
+    assert fast.mean() > 2.5 * slow.mean()
+    (plain,) = collect(["wnwwnw"], 1, tmp_path / "plain", workers=1, seed=3, T=30, show_progress=False)
+    np.testing.assert_array_equal(load_rollouts(plain).actions[0], data.actions[0])  # index 0: same seed, same knots
+    with pytest.raises(ValueError, match="knot_every"):
+        collect(["wnwwnw"], 1, tmp_path / "bad", workers=1, T=30, show_progress=False, knot_every=(0,))
