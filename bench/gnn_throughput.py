@@ -43,7 +43,7 @@ from policy.checkpoint import make_manifest
 from policy.gnn import GNNConfig, ModularGNN, loop_forward
 from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_inputs, policy_out_dims
-from policy.runtime import PolicyRunner
+from policy.runtime import FrozenGNN, PolicyRunner
 
 CLOCK: Callable[[], float] = time.perf_counter
 
@@ -135,8 +135,13 @@ def check_same(work: Workload) -> float:
     return diff
 
 
-def inference(threads: int, repeats: int) -> tuple[float, float]:
-    """(vectorised runner, loop) latency [s] for llllll at batch 1 with the policy sizes."""
+def inference(threads: int, repeats: int) -> tuple[float, float, float]:
+    """(runner, loop, per-type FrozenGNN) latency [s] for llllll at batch 1 with the policy sizes.
+
+    The FrozenGNN figure is the runner's earlier path (one pass per type
+    over the graph's index tensors, same copies in and out), for a ratio
+    measured in the same run as the runner's static plan.
+    """
     torch.manual_seed(0)
     net = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), GNNConfig.policy()).eval()
     design = Design.from_name("llllll")
@@ -150,11 +155,23 @@ def inference(threads: int, repeats: int) -> tuple[float, float]:
             outs = loop_forward(net, design, per_module)
             [m.numpy().copy() for m, _ in outs]
 
+    frozen, graph = FrozenGNN(net), GraphBatch.repeat(design, 1)
+    rank = graph.templates[0].rank
+    typed = {t: torch.zeros(graph.num_modules[t], d) for t, d in policy_in_dims(CAT).items()}
+
+    def per_type() -> None:
+        for i, (m, x) in enumerate(zip(design.modules, inputs, strict=True)):
+            typed[m.type].numpy()[rank[i]] = x
+        with torch.inference_mode():
+            means = {t: v.numpy() for t, v in frozen(graph, typed).items()}
+        [means[m.type][rank[i]].copy() for i, m in enumerate(design.modules)]
+
     for _ in range(50):
         runner.act(inputs)
         loop()
-    tr, tl = paired([lambda: runner.act(inputs), loop], max(repeats * 200, 400))
-    return tr, tl
+        per_type()
+    tr, tl, tf = paired([lambda: runner.act(inputs), loop, per_type], max(repeats * 200, 400))
+    return tr, tl, tf
 
 
 def _load() -> str:
@@ -198,9 +215,9 @@ def main() -> None:
             print(f"batch 500: {flops / 1e9:.1f} GFLOP per step (matmuls, fwd + bwd); vectorised "
                   f"{flops / tv / 1e9:.1f} GFLOP/s = {flops / tv / rate:.0%} of the matmul rate; "
                   f"loop {flops / tl / 1e9:.1f} GFLOP/s = {flops / tl / rate:.0%}")
-    tr, tl = inference(args.threads, args.repeats)
+    tr, tl, tf = inference(args.threads, args.repeats)
     print(f"inference llllll batch 1 (policy, hidden 250): runner {tr * 1e3:.3f} ms, loop {tl * 1e3:.3f} ms, "
-          f"speedup {tl / tr:.2f}x")
+          f"speedup {tl / tr:.2f}x; per-type FrozenGNN path {tf * 1e3:.3f} ms (runner / that {tr / tf:.2f})")
     print(f"load average {_load()}")
     print(f"targets: batch 500 {fraction:.0%} of the matmul rate (target >= 70%): {_met(fraction >= 0.7)}; "
           f"batch 32 {speedups[32]:.2f}x the loop (target >= 5x): {_met(speedups[32] >= 5)}; "
