@@ -14,7 +14,7 @@ width, and reports:
   per training sample (forward + backward), both relative to hidden 350.
 
 A short schedule says which widths learn as fast per step, not what each
-converges to. Usage:
+converges to. Last line: ``val_error_ratio_h<smallest>_vs_h<first>: value``. Usage:
 
     .venv/bin/python bench/gnn_hidden_sizes.py [--steps 120] [--hidden 350 175 88] [--threads 1]
 """
@@ -93,6 +93,8 @@ def main() -> None:
         print(f"| {hidden} | {params:,} | {fl / 1e6:.1f} M ({fl / ref[2]:.2f}) | {step * 1e3:.0f} ({step / ref[3]:.2f}) "
               f"| {e0:.3f} | {e1:.3f} | {base:.3f} |")
     print(f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    small = rows[-1]
+    print(f"val_error_ratio_h{small[0]}_vs_h{ref[0]}: {small[5] / ref[5]:.2f}")
 
 
 if __name__ == "__main__":
