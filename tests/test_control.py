@@ -252,7 +252,8 @@ def test_commands_follow_each_modules_outputs_in_a_mixed_design() -> None:
     outputs = [rng.normal(scale=2.0, size=2 * design.catalog[m.type].num_joints) for m in design.modules]
     ctl, _, _, _ = make("lnwwnl", velocity_scale=0.6, torque_scale=0.3)
     lower, upper, vmax, effort = layouts.joint_limits(design)
-    position = np.where(rng.random(design.num_joints) < 0.3, upper + 0.1, 0.5 * (lower + upper))
+    inside = np.clip(rng.normal(scale=0.5, size=design.num_joints), lower, upper)
+    position = np.where(np.isfinite(upper) & (rng.random(design.num_joints) < 0.4), upper + 0.1, inside)
     command = ctl._to_command(outputs, position)
     assert command is not None
     start = 0
