@@ -263,7 +263,8 @@ def test_commands_follow_each_modules_outputs_in_a_mixed_design() -> None:
         joints = slice(start, start + mtype.num_joints)
         start += mtype.num_joints
         v = np.clip(v, -0.6 * vmax[joints], 0.6 * vmax[joints])
-        v = np.where((position[joints] >= upper[joints]) & (v > 0), 0.0, v)
+        at_upper, at_lower = position[joints] >= upper[joints], position[joints] <= lower[joints]
+        v = np.where((at_upper & (v > 0)) | (at_lower & (v < 0)), 0.0, v)
         np.testing.assert_array_equal(command.velocity[joints], v, err_msg=node.uid)
         np.testing.assert_array_equal(command.torque[joints], np.clip(t, -0.3 * effort[joints], 0.3 * effort[joints]))
     assert np.any(command.velocity == 0.0) and np.any(command.velocity != 0.0)
