@@ -99,6 +99,14 @@ def test_cli_collect_writes_and_summarises(tmp_path: Path) -> None:
     bad = subprocess.run([*cmd[:4], "--designs", "xyz", "--out", str(out)], capture_output=True, text=True,
                          timeout=60, check=False)
     assert bad.returncode == 2 and "--designs" in bad.stderr
+    bad = subprocess.run([*cmd[:4], "--knot-every", "10,x", "--out", str(out)], capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert bad.returncode == 2 and "--knot-every" in bad.stderr
+    fast = tmp_path / "fast"
+    proc = subprocess.run([*cmd[:-1], str(fast), "--knot-every", "10,2"], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert load_rollouts(fast / "wnwwnw.npz").meta["knot_every"] == [10, 2]
 
 
 def test_knot_spacings_cycle_over_rollouts_and_are_recorded(tmp_path: Path) -> None:

@@ -17,6 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--seed", type=int, default=0, help="base seed; every rollout has its own derived seed")
     p.add_argument("--steps", type=int, default=100, help="control steps per rollout (default 100)")
+    p.add_argument("--knot-every", default="10",
+                   help="spline knot spacing in steps, or a comma list cycled over rollouts, e.g. 10,10,3 (default 10)")
     p.add_argument("--no-start-noise", action="store_true", help="start every rollout from the nominal pose")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output directory")
@@ -33,10 +35,17 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--designs {args.designs!r}: {exc}") from exc
     if args.rollouts_per_joint < 1 or args.steps < 1 or (args.workers is not None and args.workers < 1):
         raise ConfigError("--rollouts-per-joint, --steps and --workers must be at least 1")
+    try:
+        knots = tuple(int(k) for k in str(args.knot_every).split(","))
+    except ValueError:
+        raise ConfigError(f"--knot-every {args.knot_every!r}: expected step counts like 10 or 10,10,3") from None
+    if min(knots) < 1:
+        raise ConfigError(f"--knot-every {args.knot_every!r}: spacings must be at least 1 step")
     start = time.monotonic()
     files = collect(
         names, args.rollouts_per_joint, args.out, workers=args.workers, seed=args.seed, T=args.steps,
         show_progress=not args.quiet, start_noise=not args.no_start_noise,
+        knot_every=knots,
     )
     elapsed = time.monotonic() - start
     total = 0
