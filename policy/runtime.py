@@ -2,9 +2,10 @@
 
 :class:`PolicyRunner` binds the shared weights to one design: it precomputes
 the design's graph indices and preallocated per-type input tensors, so a
-control tick only copies the per-module inputs in, runs the network under
-``torch.inference_mode`` and copies the means out. For a GNN checkpoint the
-design's forward pass is a precomputed static plan (:class:`DesignPlan`):
+control tick only copies the per-module inputs in, runs the network and
+copies the means out. For a GNN checkpoint the design's forward pass is a
+precomputed static plan (:class:`DesignPlan`, executed with NumPy by
+:class:`NumpyPlan`, whose per-call overhead is far lower at batch 1):
 the module types present are stacked and zero-padded to one width, so each
 layer is one batched matmul over all types and the incoming messages one
 gather, about half the tensor operations of a per-type pass. The same weights serve
@@ -29,7 +30,7 @@ from policy.gnn import ModularGNN
 from policy.goals import GoalLimits
 from policy.graph import GraphBatch
 
-__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "FrozenGNN", "DesignPlan"]
+__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "FrozenGNN", "DesignPlan", "NumpyPlan"]
 
 
 class PolicyOutputError(RobotdError, RuntimeError):
@@ -226,6 +227,83 @@ class DesignPlan:
         return _run_stacked(self.out, x if self.all_out else x.index_select(0, self.out_index))
 
 
+def _np_layers(layers: Stacked) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [(w.numpy().copy(), b.numpy().copy()) for w, b in layers]
+
+
+def _np_run(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        x = np.matmul(x, w)
+        x += b
+        if i < last:
+            np.maximum(x, 0.0, out=x)
+    return x
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    np.negative(x, out=x)
+    np.exp(x, out=x)
+    x += 1.0
+    return np.reciprocal(x, out=x)
+
+
+class NumpyPlan:
+    """The same static plan as :class:`DesignPlan`, executed with NumPy (float32).
+
+    At batch 1 the network is a few dozen small matrix products, where
+    NumPy's per-call overhead (about 1-2 us) is several times lower than
+    eager PyTorch's; the arithmetic is the same, so outputs agree with the
+    torch plan to float32 rounding (tests: within 1e-5). ``inputs`` is the
+    preallocated [T, R, in] buffer the caller writes into.
+    """
+
+    def __init__(self, plan: DesignPlan) -> None:
+        self.config = plan.config
+        self.types, self.out_types = plan.types, plan.out_types
+        self.inputs = plan.inputs.numpy().copy()
+        self.inp, self.msg, self.upd = _np_layers(plan.inp), _np_layers(plan.msg), _np_layers(plan.upd)
+        self.out = _np_layers(plan.out)
+        self.cell = (plan.cell[0].numpy().copy(), plan.cell[1].numpy().copy())
+        self.cell_first = (plan.cell_first[0].numpy().copy(), plan.cell_first[1].numpy().copy())
+        self.msg_buf = np.zeros(tuple(plan.msg_buf.shape), dtype=np.float32)
+        self.msg_view = self.msg_buf[:-1].reshape(plan.shape)
+        self.gather = plan.gather.numpy().copy()
+        self.shape = plan.shape
+        self.all_out = plan.all_out
+        self.out_index = plan.out_index.numpy().copy()
+
+    def __call__(self) -> np.ndarray | None:
+        """Means [T_out, R, out] of the types with outputs, as :meth:`DesignPlan.__call__`."""
+        k = self.config.lstm_hidden
+        x = _np_run(self.inp, self.inputs)
+        h = c = x
+        w_msg, b_msg = self.msg[0]
+        for step in range(self.config.n_int):
+            np.matmul(x, w_msg, out=self.msg_view)
+            self.msg_view += b_msg
+            np.tanh(self.msg_view, out=self.msg_view)
+            incoming = self.msg_buf[self.gather].reshape(self.shape)
+            if step == 0:
+                w, b = self.cell_first
+                gates = np.matmul(np.concatenate([incoming, x], axis=-1), w)
+            else:
+                w, b = self.cell
+                gates = np.matmul(np.concatenate([incoming, x, h], axis=-1), w)
+            gates += b
+            g = np.tanh(gates[..., 2 * k : 3 * k])
+            sig = _sigmoid(gates)
+            if step == 0:
+                c = sig[..., :k] * g
+            else:
+                c = sig[..., k : 2 * k] * c + sig[..., :k] * g
+            h = sig[..., 3 * k :] * np.tanh(c)
+            x = x + _np_run(self.upd, h)
+        if not self.out:
+            return None
+        return _np_run(self.out, x if self.all_out else x[self.out_index])
+
+
 class PolicyRunner:
     """One policy instance for one design (see the module docstring).
 
@@ -274,11 +352,12 @@ class PolicyRunner:
         self._views = {t: x.numpy() for t, x in self._inputs.items()}
         tpl = self._graph.templates[0]
         self._rows = [(m.type, int(tpl.rank[i])) for i, m in enumerate(design.modules)]
-        self._plan = None
+        self._plan: NumpyPlan | None = None
         if isinstance(self.net, ModularGNN):
-            plan = self._plan = DesignPlan(self.net, self._graph)
+            plan = DesignPlan(self.net, self._graph)
+            self._plan = NumpyPlan(plan)
             # per module: a view into the plan's input buffer, and where its means come out
-            buf = plan.inputs.numpy()
+            buf = self._plan.inputs
             self._slots = [buf[plan.types.index(t), r, : self._in_dims[t]] for t, r in self._rows]
             self._out_at = [(plan.out_types.index(t), r, self._out_dims[t]) if t in plan.out_types else None
                             for t, r in self._rows]
@@ -313,9 +392,7 @@ class PolicyRunner:
                 view[...] = x
         except ValueError as exc:
             raise PolicyInputError(f"policy input of the wrong size for {self.design.label()}: {exc}") from exc
-        with torch.inference_mode():
-            out = self._plan()
-        means = None if out is None else out.numpy()
+        means = self._plan()
         empty = np.zeros(0, dtype=np.float32)
         result = [empty.copy() if at is None or means is None else means[at[0], at[1], : at[2]].copy()
                   for at in self._out_at]
