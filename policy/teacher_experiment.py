@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--work", type=Path, default=Path("runs/teacher"))
     p.add_argument("--out", type=Path, default=None, help="write the table (.md) and the rows (.json beside it)")
+    argv = sys.argv[1:] if argv is None else argv
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     design = Design.from_name(args.design)
@@ -132,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
-        args.out.write_text(f"`python -m policy.teacher_experiment {' '.join(argv or [])}`\n\n{table}\n")
+        args.out.write_text(f"`python -m policy.teacher_experiment {' '.join(argv)}`\n\n{table}\n")
     return 0
 
 
