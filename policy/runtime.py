@@ -60,10 +60,11 @@ def _output_layers(gnn: ModularGNN, t: str) -> Layers:
     return [] if out is None else _means_only(_frozen(out), gnn.out_dims[t])
 
 
-def _run(layers: Layers, x: torch.Tensor) -> torch.Tensor:
+def _run(layers: Layers, x: torch.Tensor, affine: Any = torch.addmm) -> torch.Tensor:
+    """ReLU MLP of frozen layers; ``affine(b, x, w)`` is ``addmm`` (2-D) or ``baddbmm`` (stacked types)."""
     last = len(layers) - 1
     for i, (wt, b) in enumerate(layers):
-        x = torch.addmm(b, x, wt)
+        x = affine(b, x, wt)
         if i < last:
             x = torch.relu_(x)
     return x
@@ -135,15 +136,6 @@ def _stack(per_type: Sequence[Layers], in_width: int | None = None, out_width: i
     return out
 
 
-def _run_stacked(layers: Stacked, x: torch.Tensor) -> torch.Tensor:
-    last = len(layers) - 1
-    for i, (w, b) in enumerate(layers):
-        x = torch.baddbmm(b, x, w)
-        if i < last:
-            x = torch.relu_(x)
-    return x
-
-
 class DesignPlan:
     """Static inference plan of a :class:`ModularGNN` for one graph of one design.
 
@@ -204,7 +196,7 @@ class DesignPlan:
     def __call__(self) -> torch.Tensor | None:
         """Means [T_out, R, out] of the types with outputs (row r of type t: module of rank r), None if none."""
         k = self.config.lstm_hidden
-        x = _run_stacked(self.inp, self.inputs)
+        x = _run(self.inp, self.inputs, torch.baddbmm)
         h = c = x  # replaced in the first step (state starts at zero)
         for step in range(self.config.n_int):
             w, b = self.msg[0]
@@ -221,10 +213,10 @@ class DesignPlan:
             else:
                 c = torch.addcmul(sig[..., k : 2 * k] * c, sig[..., :k], g)
             h = sig[..., 3 * k :] * torch.tanh(c)
-            x = x + _run_stacked(self.upd, h)
+            x = x + _run(self.upd, h, torch.baddbmm)
         if not self.out:
             return None
-        return _run_stacked(self.out, x if self.all_out else x.index_select(0, self.out_index))
+        return _run(self.out, x if self.all_out else x.index_select(0, self.out_index), torch.baddbmm)
 
 
 def _np_layers(layers: Stacked) -> list[tuple[np.ndarray, np.ndarray]]:
