@@ -171,7 +171,8 @@ class ModelTrainer:
         """Multi-step validation error per design and against the constant baseline.
 
         The error unit is each design's validation one-step delta std per
-        dimension, so runs on different training sets compare directly.
+        dimension (floored: :meth:`_val_scale`), so runs on different training
+        sets compare directly.
         """
         if self._val_batch is None:
             return {}
@@ -196,17 +197,26 @@ class ModelTrainer:
         All valid transitions are used, not only the sampled windows: some
         dimensions (a car's pitch and vertical speed) barely move except in
         rare bumps, and a std estimated from a few hundred windows can be 10x
-        too small, which lets those dimensions swamp the error.
+        too small, which lets those dimensions swamp the error. Some barely
+        move at all (an all-wheel body's height and roll: std 1e-4 of a
+        legged body's), so each unit is floored at a tenth of the type's std
+        pooled over all validated designs; without the floor a prediction
+        wrong by a millimetre in height counted a million times its weight.
         """
-        if name not in self._val_scales:
-            data = self.val_data[name]
-            ep, t = data.window_starts(1)
-            batch = make_batch(self.model.catalog, self.val_data, [name], [data.windows(ep, t, 1)])
-            stats = normalisation_stats(self.model.catalog, batch.states, batch.actions)
-            self._val_scales[name] = {
-                t: (stats[t]["out_std"] if t in stats else torch.ones(1)).clamp_min(1e-6)
-                for t in self.model.catalog.names
-            }
+        if not self._val_scales:
+            own: dict[str, dict[str, torch.Tensor]] = {}
+            for design in sorted(self.val_data):
+                data = self.val_data[design]
+                ep, t = data.window_starts(1)
+                batch = make_batch(self.model.catalog, self.val_data, [design], [data.windows(ep, t, 1)])
+                stats = normalisation_stats(self.model.catalog, batch.states, batch.actions)
+                own[design] = {k: v["out_std"] for k, v in stats.items()}
+            for t in self.model.catalog.names:
+                present = [own[d][t] for d in own if t in own[d]]
+                pooled = torch.stack(present).pow(2).mean(0).sqrt() if present else torch.ones(1)
+                for design in own:
+                    unit = torch.maximum(own[design][t], 0.1 * pooled) if t in own[design] else torch.ones(1)
+                    self._val_scales.setdefault(design, {})[t] = unit.clamp_min(1e-6)
         return self._val_scales[name]
 
     def _design_slice(self, batch: Batch, g: int, name: str) -> Batch:

@@ -131,3 +131,17 @@ def test_model_learns_well_below_constant_baseline(arch: str, steps: int) -> Non
     assert result["error"] < 0.5 * before["error"]
     for d in result["designs"].values():
         assert d["error_per_step"][0] < 0.5  # one-step error, in units of the one-step delta std
+
+
+def test_validation_unit_is_floored_for_dimensions_that_barely_move() -> None:
+    """A dimension nearly constant in one design is measured against a tenth of its pooled std."""
+    names = ["lwllwl", "wnwwnw"]
+    data = {n: synthetic_rollouts(Design.from_name(n), 20, 10, seed=i) for i, n in enumerate(names)}
+    data["wnwwnw"].states[:, :, 3] = 0.0  # the car's body never rolls
+    model = DynamicsModel(CAT, build_core("gnn", CAT, names, TINY))
+    trainer = ModelTrainer(model, data, data, TrainConfig(val_windows=20, val_horizon=2))
+    car, walker = trainer._val_scale("wnwwnw")["body"], trainer._val_scale("lwllwl")["body"]
+    # pooled std of the roll delta: sqrt((walker^2 + 0^2) / 2); the car gets a tenth of it
+    assert car[3].item() == pytest.approx(0.1 * walker[3].item() / math.sqrt(2), rel=1e-4)
+    assert walker[3].item() > 1e-3  # the walker rolls: its own std is its unit
+    assert torch.all(car[6:8] > 0.1 * walker[6:8] / math.sqrt(2))  # moving dims keep their own std
