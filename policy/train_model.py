@@ -207,8 +207,8 @@ class ModelTrainer:
             own: dict[str, dict[str, torch.Tensor]] = {}
             for design in sorted(self.val_data):
                 data = self.val_data[design]
-                ep, t = data.window_starts(1)
-                batch = make_batch(self.model.catalog, self.val_data, [design], [data.windows(ep, t, 1)])
+                ep, start = data.window_starts(1)
+                batch = make_batch(self.model.catalog, self.val_data, [design], [data.windows(ep, start, 1)])
                 stats = normalisation_stats(self.model.catalog, batch.states, batch.actions)
                 own[design] = {k: v["out_std"] for k, v in stats.items()}
             for t in self.model.catalog.names:
