@@ -6,16 +6,23 @@ learning rate with the full sequence length and all designs per step, and
 draws ``new_data_fraction`` of every design's windows from the newest
 TrajOpt data. Validation always uses the same held-out random rollouts, so
 the error is comparable across iterations.
+
+A long fit checkpoints itself every ``CHECKPOINT_SECONDS`` (model weights,
+optimiser, step, RNG and the training seconds spent, ``trainer.pt`` beside
+the weights), so an interrupted stage resumes mid-way with its wall-time
+cap counting the time already spent, and a run in progress can be probed
+(``python -m policy.model_probe --model RUN/iterN/model``).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from modules_hw.catalog import DEFAULT_CATALOG
 from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
@@ -25,7 +32,11 @@ from policy.model import DynamicsModel
 from policy.train_model import Batch, ModelTrainer, TrainConfig, build_core, make_batch
 from policy.trajdata import TrajData
 
-__all__ = ["fit_model", "as_rollouts", "merge_rollouts", "MixedTrainer"]
+__all__ = ["fit_model", "as_rollouts", "merge_rollouts", "MixedTrainer", "CHECKPOINT_SECONDS"]
+
+CHECKPOINT_SECONDS = 300.0
+"""Wall time between mid-stage checkpoints of a model fit."""
+PARTIAL = "trainer.pt"
 
 
 def as_rollouts(data: TrajData, steps: int | None = None) -> Rollouts:
@@ -89,20 +100,27 @@ def _train_config(cfg: MBRLConfig, refit: bool, n_designs: int, seed: int) -> Tr
     )
 
 
-def _train(trainer: ModelTrainer, steps: int, max_seconds: float, progress: bool) -> dict[str, Any]:
-    """``steps`` optimiser steps or until the wall-time cap, then one validation."""
+def _train(trainer: ModelTrainer, steps: int, max_seconds: float, progress: bool, spent: float = 0.0,
+           checkpoint: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """``steps`` optimiser steps or until the wall-time cap (``spent`` seconds of it already used), then
+    one validation; ``checkpoint(seconds_spent)`` is called every ``CHECKPOINT_SECONDS``."""
     from tqdm import tqdm
 
-    deadline = time.monotonic() + max_seconds if max_seconds > 0 else float("inf")
-    with tqdm(total=steps, desc="model", unit="step", disable=not progress) as bar:
+    start = time.monotonic() - spent
+    last = time.monotonic()
+    cap = max_seconds if max_seconds > 0 else float("inf")
+    with tqdm(total=steps, initial=trainer.step, desc="model", unit="step", disable=not progress) as bar:
         while trainer.step < steps:
-            if time.monotonic() > deadline:
+            if time.monotonic() - start > cap:
                 bar.write(f"model: wall-time cap of {max_seconds:.0f} s reached after {trainer.step} steps")
                 break
             loss = trainer.train_step()
             bar.update(1)
             if trainer.step % 10 == 0:
                 bar.set_postfix(loss=f"{loss:.3f}", H=trainer.horizon(trainer.step))
+            if checkpoint is not None and time.monotonic() - last > CHECKPOINT_SECONDS:
+                checkpoint(time.monotonic() - start)
+                last = time.monotonic()
     return trainer.validate()
 
 
@@ -119,23 +137,42 @@ def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, 
         val[n] = va
     refit = previous is not None
     tcfg = _train_config(cfg, refit, len(names), seed)
-    if previous is not None:
+    resume = (out / PARTIAL).is_file()
+    if resume:  # an interrupted fit of this stage: continue it
+        model, _ = load_checkpoint(out, kind="model")
+    elif previous is not None:
         model, _ = load_checkpoint(previous, kind="model")
-        assert isinstance(model, DynamicsModel)
-        newest = {n: as_rollouts(earlier[-1][n]) for n in names}
-        trainer: ModelTrainer = MixedTrainer(model, train, val, tcfg, newest, cfg.model.new_data_fraction)
     else:
         core = build_core("gnn", DEFAULT_CATALOG, names, cfg.model.gnn())
         model = DynamicsModel(DEFAULT_CATALOG, core, normalise=True)
+    assert isinstance(model, DynamicsModel)
+    trainer: ModelTrainer
+    if refit:
+        newest = {n: as_rollouts(earlier[-1][n]) for n in names}
+        trainer = MixedTrainer(model, train, val, tcfg, newest, cfg.model.new_data_fraction)
+    else:
         trainer = ModelTrainer(model, train, val, tcfg)
+    spent = 0.0
+    if resume:
+        state = torch.load(out / PARTIAL, weights_only=True)
+        trainer.load_state_dict(state)
+        spent = float(state.get("seconds", 0.0))
+    elif not refit:
         trainer.fit_normalisation()
     model.train()
+
+    def manifest(validation: Mapping[str, Any]) -> dict[str, Any]:
+        return make_manifest("model", "gnn", DEFAULT_CATALOG, cfg.model.gnn(), designs=names,
+                             normalisation={"enabled": True}, train=tcfg.to_json(), step=trainer.step,
+                             validation={"error": validation.get("error"), "baseline": validation.get("baseline")})
+
+    def checkpoint(seconds: float) -> None:
+        save_checkpoint(out, model, manifest({}), extra={PARTIAL: {**trainer.state_dict(), "seconds": seconds}})
+
     cap = cfg.model.refit_max_seconds if refit else cfg.model.first_max_seconds
-    result = _train(trainer, tcfg.steps, cap, progress)
-    manifest = make_manifest("model", "gnn", DEFAULT_CATALOG, cfg.model.gnn(), designs=names,
-                             normalisation={"enabled": True}, train=tcfg.to_json(),
-                             validation={"error": result.get("error"), "baseline": result.get("baseline")})
-    save_checkpoint(out, model, manifest)
+    result = _train(trainer, tcfg.steps, cap, progress, spent, checkpoint)
+    save_checkpoint(out, model, manifest(result))
+    (out / PARTIAL).unlink(missing_ok=True)
     return {"model_val_error": float(result.get("error", np.nan)),
             "model_val_baseline": float(result.get("baseline", np.nan)), "model_steps": trainer.step,
             "model_train_episodes": int(sum(r.num_episodes for r in train.values()))}

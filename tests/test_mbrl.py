@@ -140,3 +140,52 @@ def test_shipped_configs_load() -> None:
     assert paper.iterations == 3 and paper.model.first_steps == 10000 and paper.bc.steps == 7000
     assert len(paper.designs) == 12 and len(cpu.designs) == 12
     assert cpu.trajopt.horizon == 20 and cpu.trajopt.execute == 10
+    long = load_config(root / "cpu_long.toml")
+    assert long.model.first_steps > cpu.model.first_steps and long.collect == cpu.collect
+
+
+def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fit killed between checkpoints continues from the last one and ends where an unbroken fit ends."""
+    import torch
+
+    from policy import mbrl_model
+    from policy.data import save_rollouts, synthetic_rollouts
+    from policy.train_model import ModelTrainer
+
+    torch.set_num_threads(1)
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    cfg = load_config(config)
+    data = tmp_path / "random"
+    data.mkdir()
+    for i, name in enumerate(cfg.designs):
+        save_rollouts(data / f"{name}.npz", synthetic_rollouts(Design.from_name(name), 12, 12, seed=i))
+    monkeypatch.setattr(mbrl_model, "CHECKPOINT_SECONDS", -1.0)  # a checkpoint after every step
+
+    torch.manual_seed(0)
+    unbroken = mbrl_model.fit_model(cfg, data, [], None, tmp_path / "a", seed=0, progress=False)
+
+    original = ModelTrainer.train_step
+
+    def dies_at_step_25(self: ModelTrainer) -> float:
+        if self.step == 25:
+            raise KeyboardInterrupt
+        return original(self)
+
+    monkeypatch.setattr(ModelTrainer, "train_step", dies_at_step_25)
+    torch.manual_seed(0)
+    with pytest.raises(KeyboardInterrupt):
+        mbrl_model.fit_model(cfg, data, [], None, tmp_path / "b", seed=0, progress=False)
+    partial = torch.load(tmp_path / "b" / "trainer.pt", weights_only=True)
+    assert partial["step"] == 25 and partial["seconds"] > 0
+    monkeypatch.setattr(ModelTrainer, "train_step", original)
+    torch.manual_seed(123)  # a fresh initialisation would differ: the resumed fit must not make one
+    resumed = mbrl_model.fit_model(cfg, data, [], None, tmp_path / "b", seed=0, progress=False)
+
+    assert resumed["model_steps"] == unbroken["model_steps"] == cfg.model.first_steps
+    assert not (tmp_path / "b" / "trainer.pt").exists()
+    wa = torch.load(tmp_path / "a" / "weights.pt", weights_only=True)
+    wb = torch.load(tmp_path / "b" / "weights.pt", weights_only=True)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.allclose(wa[k], wb[k], atol=1e-6), k
