@@ -1,7 +1,11 @@
 """Daemon tick latency, CPU share, highest tick rate and discovery latency.
 
     .venv/bin/python bench/daemon_tick.py [--seconds 10] [--ticks 600] [--plot docs/daemon_tick.png]
-                                          [--realtime-priority N]
+                                          [--realtime-priority N] [--policy shipped|fresh|DIR]
+
+The policy is the shipped one (``robotd/assets/policy``, what ``robotd demo``
+and ``robotd run`` load) unless ``--policy fresh`` (an untrained policy of the
+paper's sizes, about 2.5x the shipped one's FLOPs) or a checkpoint directory.
 
 1. Tick latency of the daemon's own work (read, observations, policy,
    checks, write, telemetry enqueue) for llllll with telemetry on, ticks
@@ -40,7 +44,7 @@ from robotd.backends import create_backend
 from robotd.control import State, TickRecord
 from robotd.daemon import Daemon, DaemonSettings
 from robotd.messages import Goal
-from robotd.policy_source import RunnerPolicySource
+from robotd.policy_source import SHIPPED_POLICY, RunnerPolicySource
 from robotd.telemetry import Telemetry, TelemetrySettings
 from robotd.zenoh_config import ZenohSettings, client_config
 
@@ -301,10 +305,15 @@ def main() -> None:
     p.add_argument("--plot", type=Path, default=None)
     p.add_argument("--realtime-priority", type=int, default=0,
                    help="SCHED_FIFO priority of the control loop (DaemonSettings.realtime_priority; 0: off)")
+    p.add_argument("--policy", default="shipped", help="shipped (default), fresh (paper sizes) or a checkpoint dir")
     args = p.parse_args()
     global REALTIME_PRIORITY
     REALTIME_PRIORITY = args.realtime_priority
-    policy = RunnerPolicySource.fresh()
+    if args.policy == "fresh":
+        policy = RunnerPolicySource.fresh()
+    else:
+        policy = RunnerPolicySource.load(SHIPPED_POLICY if args.policy == "shipped" else Path(args.policy))
+    print(f"{policy.description}; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory(prefix="robotd-bench-") as tmp_name:
         tmp = Path(tmp_name)
         t_start = time.perf_counter()
