@@ -92,6 +92,7 @@ def time_linearisation(f: ModelDynamics, x: Tensor, u: Tensor) -> None:
     """Milliseconds per linearisation point of each way to get the Jacobians."""
     print(f"linearisation of {x.shape[0]} points (n = {x.shape[1]}, m = {u.shape[1]}), ms per point:")
     ways = {
+        "gnn (block-structured, exact)": lambda: jacobians(f, x, u, "gnn"),
         "rev (vjp, vmap over 48 rows), chunk 8": lambda: jacobians(f, x, u, "rev", 8),
         "rev, all rows at once": lambda: jacobians(f, x, u, "rev", None),
         "loop (a plain backward pass per row, all points)": lambda: jacobians(f, x, u, "loop"),
@@ -183,7 +184,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=8)
     ap.add_argument("--bf16", action="store_true", help="linearise with bfloat16 matrix products")
     ap.add_argument("--also-bf16", action="store_true", help="also time a solve with bfloat16 Jacobians")
-    ap.add_argument("--mode", default="rev", choices=["rev", "loop", "fwd", "fd"])
+    ap.add_argument("--mode", default="gnn", choices=["gnn", "rev", "loop", "fwd", "fd"],
+                    help="how the model is linearised (gnn: block-structured exact Jacobians)")
     ap.add_argument("--skip-mpc", action="store_true")
     ap.add_argument("--linearisation", action="store_true", help="also time the ways to linearise")
     ap.add_argument("--plot", default="", help="write a PNG of cost per iteration and wall times here")

@@ -12,7 +12,12 @@ vmaps these over the basis, so one call linearises all ``T * B`` points:
   all points at once (no vmap; no per-time-step loop either);
 - ``"fwd"``: ``n + m`` Jacobian-vector products batched (the primal once);
 - ``"fd"``: central finite differences, ``2 (n + m)`` perturbed copies in
-  one batched call (what the paper's authors used; a reference).
+  one batched call (what the paper's authors used; a reference);
+- ``"gnn"``: for :class:`ModelDynamics` on a :class:`policy.gnn.ModularGNN`,
+  the same Jacobians block by block (:class:`GNNJacobians`): each output
+  row goes back only through the networks it depends on, each module's
+  input columns forward only through its own input network; several times
+  fewer products than ``"rev"``, which it falls back to for other ``f``.
 
 Reverse mode needs ``n`` products against forward mode's ``n + m``; which
 one is faster depends on the model; ``bench/trajopt.py`` measures both.
@@ -25,11 +30,13 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 import torch
-from torch import Tensor
-from torch.func import jvp, vjp, vmap
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.func import jacfwd, jvp, vjp, vmap
 
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
+from policy.model import integrate, model_state
 
 if TYPE_CHECKING:
     from policy.model import DynamicsModel
@@ -44,7 +51,7 @@ __all__ = [
     "design_angle_mask",
 ]
 
-Mode = Literal["rev", "loop", "fwd", "fd"]
+Mode = Literal["rev", "loop", "fwd", "fd", "gnn"]
 
 _Fn = Callable[[Tensor, Tensor], Tensor]
 
@@ -135,7 +142,25 @@ def jacobians(
         return _jac_fwd(f, x.detach(), u.detach(), chunk)
     if mode == "fd":
         return finite_difference_jacobians(f, x.detach(), u.detach())
-    raise LinearizeError(f"unknown linearisation mode {mode!r}; use 'rev', 'loop', 'fwd' or 'fd'")
+    if mode == "gnn":
+        structured = _structured(f)
+        if structured is not None:
+            return structured(x.detach(), u.detach())
+        return _jac_rev(f, x.detach(), u.detach(), chunk)
+    raise LinearizeError(f"unknown linearisation mode {mode!r}; use 'rev', 'loop', 'fwd', 'fd' or 'gnn'")
+
+
+def _structured(f: _Fn) -> GNNJacobians | None:
+    """The block-structured linearisation of ``f`` when it is a GNN model's dynamics (built once per ``f``)."""
+    if not isinstance(f, ModelDynamics):
+        return None
+    from policy.gnn import ModularGNN
+
+    if not isinstance(f.model.core, ModularGNN):
+        return None
+    if f._structured is None:
+        f._structured = GNNJacobians(f)
+    return f._structured
 
 
 @dataclass(frozen=True)
@@ -183,6 +208,7 @@ class ModelDynamics:
         self.design = design
         self.state_dim = sum(design.catalog[m.type].state_dim for m in design.modules)
         self.action_dim = design.num_joints
+        self._structured: GNNJacobians | None = None
 
     def __call__(self, x: Tensor, u: Tensor) -> Tensor:
         from policy.graph import GraphBatch
@@ -191,6 +217,275 @@ class ModelDynamics:
         out = self.model.step(graph, x, u)
         assert isinstance(out, Tensor)
         return out
+
+
+
+# -- structured Jacobians of the modular GNN ------------------------------------------------
+#
+# A module's output row only passes back through that module's output MLP and last update
+# MLP; the modules' networks mix only where messages cross an edge. The dense reverse mode
+# above pushes every one of the n cotangent rows through every module's MLPs (zeros
+# included); here each row goes only where it is non-zero: reverse mode from the outputs
+# (per module, tracking which output rows reach which module), forward mode through the
+# input MLPs (each module's own few input columns), and the two meet in small products.
+
+
+def _lin_layers(seq: nn.Sequential) -> list[nn.Linear]:
+    return [layer for layer in seq if isinstance(layer, nn.Linear)]
+
+
+def _mlp_record(lins: list[nn.Linear], x: Tensor) -> tuple[Tensor, list[Tensor]]:
+    """Output of an :func:`policy.gnn.mlp` and the 0/1 masks of its ReLUs."""
+    masks = []
+    for lin in lins[:-1]:
+        x = F.linear(x, lin.weight, lin.bias)
+        mask = (x > 0).to(x.dtype)
+        x = x * mask
+        masks.append(mask)
+    return F.linear(x, lins[-1].weight, lins[-1].bias), masks
+
+
+def _mlp_vjp(lins: list[nn.Linear], masks: list[Tensor], g: Tensor, skip_last: bool = False) -> Tensor:
+    """Cotangent rows ``g [N, R, out]`` (or ``[N, R, hidden]`` past the last layer) -> ``[N, R, in]``."""
+    if not skip_last:
+        g = g @ lins[-1].weight
+    for i, (lin, mask) in enumerate(zip(reversed(lins[:-1]), reversed(masks), strict=True)):
+        g = g.mul_(mask[:, None, :]) if i > 0 or not skip_last else g * mask[:, None, :]
+        g = g @ lin.weight
+    return g
+
+
+def _mlp_jvp_t(lins: list[nn.Linear], masks: list[Tensor]) -> Tensor:
+    """Transposed Jacobian ``[N, in, out]`` of an MLP from its input (forward mode, one column per input)."""
+    t = (lins[0].weight.t()[None] * masks[0][:, None, :]).contiguous()
+    for lin, mask in zip(lins[1:-1], masks[1:], strict=True):
+        t = F.linear(t, lin.weight).mul_(mask[:, None, :])
+    return F.linear(t, lins[-1].weight)
+
+
+@dataclass
+class _Cell:
+    """What one LSTM-style update needs for its backward pass."""
+
+    si: Tensor
+    sf: Tensor
+    tg: Tensor
+    so: Tensor
+    tc: Tensor
+    c_prev: Tensor
+
+
+def _cell_vjp(cell: _Cell, weight: Tensor, gh: Tensor | None, gc: Tensor | None) -> tuple[Tensor, Tensor]:
+    """Cotangents ``[N, R, .]`` on h and c -> on the cell input ``[incoming, x, h_prev]`` and on c_prev."""
+    r = (gh if gh is not None else gc)
+    assert r is not None
+    so, tc = cell.so[:, None], cell.tc[:, None]
+    g_c = gc if gc is not None else r.new_zeros(())
+    g_o = r.new_zeros(()) if gh is None else gh * tc * so * (1 - so)
+    if gh is not None:
+        g_c = g_c + gh * so * (1 - tc * tc)
+    si, sf, tg = cell.si[:, None], cell.sf[:, None], cell.tg[:, None]
+    g_f = g_c * cell.c_prev[:, None] * sf * (1 - sf)
+    g_i = g_c * tg * si * (1 - si)
+    g_g = g_c * si * (1 - tg * tg)
+    g_o = g_o.expand_as(g_i)
+    g_gates = torch.cat([g_i, g_f, g_g, g_o], -1)
+    return g_gates @ weight, g_c * sf
+
+
+Rows = tuple[int, ...]
+
+
+def _aligned(a: tuple[Rows, Tensor] | None, b: tuple[Rows, Tensor] | None
+             ) -> tuple[Rows, Tensor | None, Tensor | None]:
+    """Two cotangents on the same module brought to the same (union of) rows."""
+    if a is None or b is None:
+        rows = (a or b)[0]  # type: ignore[index]
+        return rows, None if a is None else a[1], None if b is None else b[1]
+    if a[0] == b[0]:
+        return a[0], a[1], b[1]
+    store: dict[int, tuple[Rows, Tensor]] = {0: a}
+    _add(store, 0, b[0], torch.zeros_like(b[1]))
+    union = store[0][0]
+    out = []
+    for rows, g in (a, b):
+        full = g.new_zeros(g.shape[0], len(union), g.shape[-1])
+        full.index_copy_(1, torch.tensor([union.index(r) for r in rows], device=g.device), g)
+        out.append(full)
+    return union, out[0], out[1]
+
+
+def _add(store: dict[int, tuple[Rows, Tensor]], key: int, rows: Rows, g: Tensor) -> None:
+    """Accumulate cotangent rows ``rows`` (global output rows, sorted) on module ``key``."""
+    if key not in store:
+        store[key] = (rows, g)
+        return
+    rows0, g0 = store[key]
+    if rows0 == rows:
+        store[key] = (rows, g0 + g)
+        return
+    union = tuple(sorted(set(rows0) | set(rows)))
+    pos = {r: i for i, r in enumerate(union)}
+    out = g.new_zeros(g.shape[0], len(union), g.shape[-1])
+    for rr, gg in ((rows0, g0), (rows, g)):
+        out.index_add_(1, torch.tensor([pos[r] for r in rr], device=g.device), gg.to(out.dtype))
+    store[key] = (union, out)
+
+
+class GNNJacobians:
+    """Exact Jacobians of :class:`ModelDynamics` on a :class:`policy.gnn.ModularGNN`, block by block.
+
+    Same values as :func:`jacobians` (up to float rounding) at a fraction
+    of its products: the frame changes and normalisation around the core
+    are differentiated with ``torch.func`` (cheap), the core by hand.
+    """
+
+    def __init__(self, f: ModelDynamics) -> None:
+        from policy.gnn import ModularGNN
+
+        core = f.model.core
+        if not isinstance(core, ModularGNN):
+            raise LinearizeError(f"structured Jacobians need a ModularGNN core, got {type(core).__name__}")
+        self.f, self.core, self.cfg = f, core, core.config
+        design, cat = f.design, f.design.catalog
+        self.types = [m.type for m in design.modules]
+        self.nets = [core.net(t) for t in self.types]
+        self.mtypes = [cat[t] for t in self.types]
+        self.out_dims = [core.out_dims[t] if core.net(t).out is not None else 0 for t in self.types]
+        self.in_dims = [core.in_dims[t] for t in self.types]
+        self.neighbours: list[dict[int, tuple[int, int]]] = [{} for _ in design.modules]
+        for parent, child, port in design.edges():
+            self.neighbours[parent][port - 1] = (child, 0)
+            self.neighbours[child][0] = (parent, port - 1)
+        offs = [0]
+        for d in self.out_dims:
+            offs.append(offs[-1] + d)
+        self.row_off = offs
+        s_off, a_off, i_off = [0], [0], [0]
+        for mt, d_in in zip(self.mtypes, self.in_dims, strict=True):
+            s_off.append(s_off[-1] + mt.state_dim)
+            a_off.append(a_off[-1] + mt.action_dim)
+            i_off.append(i_off[-1] + d_in)
+        self.s_off, self.a_off, self.i_off = s_off, a_off, i_off
+
+    # the parts around the core (flat per point: x [S], u [A])
+    def _pre(self, x: Tensor, u: Tensor) -> Tensor:
+        model, parts = self.f.model, []
+        for k, mt in enumerate(self.mtypes):
+            s = x[..., self.s_off[k] : self.s_off[k + 1]]
+            a = u[..., self.a_off[k] : self.a_off[k + 1]]
+            v = torch.cat([model_state(mt, s), a], -1)
+            parts.append((v - model.get_buffer(f"in_mean_{mt.name}")) / model.get_buffer(f"in_std_{mt.name}"))
+        return torch.cat(parts, -1)
+
+    def _post(self, x: Tensor, mean: Tensor) -> Tensor:
+        model, parts = self.f.model, []
+        for k, mt in enumerate(self.mtypes):
+            s = x[..., self.s_off[k] : self.s_off[k + 1]]
+            d = mean[..., self.row_off[k] : self.row_off[k + 1]]
+            parts.append(integrate(mt, s, model.denormalise(mt.name, d)))
+        return torch.cat(parts, -1)
+
+    def core_jacobian(self, inp: Tensor) -> tuple[Tensor, Tensor]:
+        """Core means ``[N, O]`` and their Jacobian ``[N, O, I]`` w.r.t. the flat core inputs ``[N, I]``."""
+        cfg, nets, mods = self.cfg, self.nets, range(len(self.nets))
+        n_pts, msg_w = inp.shape[0], cfg.message
+        # forward, recording what the backward needs
+        ins = [inp[:, self.i_off[k] : self.i_off[k + 1]] for k in mods]
+        inp_rec = [_mlp_record(_lin_layers(nets[k].inp), ins[k]) for k in mods]
+        xs = [[r[0] for r in inp_rec]]
+        h = [inp.new_zeros(n_pts, cfg.lstm_hidden) for _ in mods]
+        c = list(h)
+        msgs, cells, upd_masks = [], [], []
+        for _ in range(cfg.n_int):
+            x = xs[-1]
+            msg = [nets[k].messages(x[k]) for k in mods]
+            msgs.append(msg)
+            zero = inp.new_zeros(n_pts, msg_w)
+            step_cells, step_masks, x_new, h_new, c_new = [], [], [], [], []
+            for k in mods:
+                parts = []
+                for p in range(nets[k].num_ports):
+                    if p in self.neighbours[k]:
+                        j, q = self.neighbours[k][p]
+                        parts.append(msg[j][:, q * msg_w : (q + 1) * msg_w])
+                    else:
+                        parts.append(zero)
+                z = torch.cat([*parts, x[k], h[k]], -1)
+                i, fg, g, o = F.linear(z, nets[k].cell.weight, nets[k].cell.bias).chunk(4, -1)
+                si, sf, tg, so = torch.sigmoid(i), torch.sigmoid(fg), torch.tanh(g), torch.sigmoid(o)
+                cn = sf * c[k] + si * tg
+                tc = torch.tanh(cn)
+                hn = so * tc
+                up, masks = _mlp_record(_lin_layers(nets[k].update), hn)
+                step_cells.append(_Cell(si, sf, tg, so, tc, c[k]))
+                step_masks.append(masks)
+                x_new.append(x[k] + up)
+                h_new.append(hn)
+                c_new.append(cn)
+            cells.append(step_cells)
+            upd_masks.append(step_masks)
+            xs.append(x_new)
+            h, c = h_new, c_new
+        means, cot_x = [], {}
+        for k in mods:
+            out_net = nets[k].out
+            if self.out_dims[k] == 0 or out_net is None:
+                continue
+            lins = _lin_layers(out_net)
+            y, masks = _mlp_record(lins, xs[-1][k])
+            means.append(y[:, : self.out_dims[k]])
+            rows = tuple(range(self.row_off[k], self.row_off[k + 1]))
+            cot_x[k] = (rows, _mlp_vjp(lins, masks, lins[-1].weight[None, : self.out_dims[k]], skip_last=True))
+        # reverse through the propagation steps, each cotangent row only where it is non-zero
+        cot_h: dict[int, tuple[Rows, Tensor]] = {}
+        cot_c: dict[int, tuple[Rows, Tensor]] = {}
+        for s in reversed(range(cfg.n_int)):
+            below: dict[int, tuple[Rows, Tensor]] = {}
+            for k, (rows, g) in cot_x.items():
+                _add(below, k, rows, g)  # the residual x_s = x_{s-1} + update(h_s)
+                _add(cot_h, k, rows, _mlp_vjp(_lin_layers(nets[k].update), upd_masks[s][k], g))
+            h_below: dict[int, tuple[Rows, Tensor]] = {}
+            c_below: dict[int, tuple[Rows, Tensor]] = {}
+            to_msg: dict[int, list[tuple[int, Rows, Tensor]]] = {}
+            for k in sorted(set(cot_h) | set(cot_c)):
+                rows, gh, gc = _aligned(cot_h.get(k), cot_c.get(k))
+                gz, gc_prev = _cell_vjp(cells[s][k], nets[k].cell.weight, gh, gc)
+                ports = nets[k].num_ports
+                _add(below, k, rows, gz[..., ports * msg_w : ports * msg_w + cfg.internal])
+                if s > 0:
+                    _add(h_below, k, rows, gz[..., ports * msg_w + cfg.internal :])
+                    _add(c_below, k, rows, gc_prev)
+                for p, (j, q) in self.neighbours[k].items():
+                    to_msg.setdefault(j, []).append((q, rows, gz[..., p * msg_w : (p + 1) * msg_w]))
+            for j, pieces in to_msg.items():
+                union = tuple(sorted({r for _, rr, _ in pieces for r in rr}))
+                pos = {r: i for i, r in enumerate(union)}
+                gm = inp.new_zeros(n_pts, len(union), nets[j].num_ports * msg_w)
+                for q, rr, gg in pieces:
+                    idx = torch.tensor([pos[r] for r in rr], device=inp.device)
+                    gm[..., q * msg_w : (q + 1) * msg_w].index_add_(1, idx, gg.to(gm.dtype))
+                m = msgs[s][j]
+                gm = gm * (1 - m * m)[:, None, :]
+                _add(below, j, union, gm @ nets[j].msg.weight)
+            cot_x, cot_h, cot_c = below, h_below, c_below
+        jac = inp.new_zeros(n_pts, self.row_off[-1], self.i_off[-1])
+        for k, (rows, g) in cot_x.items():
+            jt = _mlp_jvp_t(_lin_layers(nets[k].inp), inp_rec[k][1])  # [N, in_k, internal]
+            block = g @ jt.transpose(1, 2)
+            idx = torch.tensor(rows, device=inp.device)
+            jac[:, :, self.i_off[k] : self.i_off[k + 1]].index_copy_(1, idx, block.to(jac.dtype))
+        return torch.cat(means, -1), jac
+
+    def __call__(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """``A [N, S, S]`` and ``B [N, S, A]`` at every row of ``x [N, S]``, ``u [N, A]``."""
+        with torch.no_grad():
+            inp = self._pre(x, u)
+            mean, jcore = self.core_jacobian(inp)
+            jpre_x, jpre_u = vmap(jacfwd(self._pre, argnums=(0, 1)))(x, u)
+            jpost_x, jpost_m = vmap(jacfwd(self._post, argnums=(0, 1)))(x, mean)
+            left = jpost_m @ jcore.to(x.dtype)
+            return jpost_x + left @ jpre_x, left @ jpre_u
 
 
 def design_angle_mask(design: Design, extra: int = 0) -> Tensor:
