@@ -1,21 +1,24 @@
 """Running a policy checkpoint on one design, fast at batch 1.
 
 :class:`PolicyRunner` binds the shared weights to one design: it precomputes
-the design's graph indices and preallocated per-type input tensors, so a
-control tick only copies the per-module inputs in, runs the network and
-copies the means out. For a GNN checkpoint the design's forward pass is a
-precomputed static plan (:class:`DesignPlan`, executed with NumPy by
-:class:`NumpyPlan`, whose per-call overhead is far lower at batch 1):
-the module types present are stacked and zero-padded to one width, so each
-layer is one batched matmul over all types and the incoming messages one
-gather, about half the tensor operations of a per-type pass. The same weights serve
-every design (:meth:`PolicyRunner.for_design`), zero-shot for designs never
-trained on.
+the design's graph indices and preallocated inputs, so a control tick only
+copies the per-module inputs in, runs the network and copies the means out.
+For a GNN checkpoint the design's forward pass is a :class:`CompiledPlan`: a
+flat list of NumPy calls on preallocated buffers, one matmul per layer and
+module type with the biases folded in, all LSTM gates in one matmul, the
+gathers as strided copies, the work no output needs left out and subnormal
+weights flushed (NumPy's per-call overhead at batch 1 is far lower than
+eager PyTorch's). The same weights serve every design
+(:meth:`PolicyRunner.for_design`), zero-shot for designs never trained on.
+:class:`DesignPlan` (stacked, zero-padded types; torch) with its NumPy
+executor :class:`NumpyPlan`, and the per-type :class:`FrozenGNN`, are the
+earlier paths, kept for comparison.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +29,12 @@ from torch import nn
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
 from policy.checkpoint import check_design, load_checkpoint
-from policy.gnn import ModularGNN
+from policy.gnn import GNNConfig, ModularGNN
 from policy.goals import GoalLimits
 from policy.graph import GraphBatch
 
-__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "FrozenGNN", "DesignPlan", "NumpyPlan"]
+__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "CompiledPlan", "FrozenGNN", "DesignPlan",
+           "NumpyPlan"]
 
 
 class PolicyOutputError(RobotdError, RuntimeError):
@@ -296,6 +300,263 @@ class NumpyPlan:
         return _np_run(self.out, x if self.all_out else x[self.out_index])
 
 
+Op = Callable[[], object]
+"""One precomputed NumPy call of a :class:`CompiledPlan` (buffers bound in)."""
+
+_ZERO = np.float32(0.0)
+
+
+def _linears_of(seq: nn.Module) -> list[nn.Linear]:
+    return [m for m in seq.modules() if isinstance(m, nn.Linear)]
+
+
+def _with_bias(layer: nn.Linear) -> np.ndarray:
+    """[in + 1, out]: the transposed weights, then the bias as a row (multiplied by a ones column)."""
+    return np.concatenate([layer.weight.detach().t().numpy(), layer.bias.detach().numpy()[None]])
+
+
+def _as_slice(v: np.ndarray) -> slice | None:
+    """Integers ``v`` (in order) as a slice, None if not evenly spaced."""
+    if len(v) == 1:
+        return slice(int(v[0]), int(v[0]) + 1)
+    step = int(v[1] - v[0])
+    if step == 0 or not (np.diff(v) == step).all():
+        return None
+    stop = int(v[-1]) + step
+    return slice(int(v[0]), stop if stop >= 0 else None, step)
+
+
+def _copy_op(dst: np.ndarray, src: np.ndarray, rows: np.ndarray, ports: np.ndarray, slots: np.ndarray) -> Op:
+    """Copy message slots ``src[slots]`` into ``dst[rows, ports]``: one strided copy where the indices allow."""
+    for fixed, moving, by_row in ((rows, ports, True), (ports, rows, False)):
+        if (fixed == fixed[0]).all():
+            order = np.argsort(moving, kind="stable")
+            run, from_ = _as_slice(moving[order]), _as_slice(slots[order])
+            if run is not None and from_ is not None:
+                view = dst[int(fixed[0]), run] if by_row else dst[run, int(fixed[0])]
+                return partial(np.copyto, view, src[from_])
+
+    def scatter() -> None:
+        dst[rows, ports] = src[slots]
+    return scatter
+
+
+class _TypeBuffers:
+    """Preallocated activations of one module type in a :class:`CompiledPlan`.
+
+    ``cin`` [n, incoming | x | 1 | h | 1] is the cell's input and holds the
+    state: the message gather writes the incoming part, the input and
+    update MLPs write x, the cell writes h; the ones columns add biases.
+    """
+
+    def __init__(self, rows: int, in_dim: int, ports: int, cfg: GNNConfig) -> None:
+        m, k, width, mp = cfg.message, cfg.lstm_hidden, cfg.internal, ports * cfg.message
+        self.inp = np.zeros((rows, in_dim + 1), dtype=np.float32)
+        self.inp[:, -1] = 1.0
+        self.cin = np.zeros((rows, mp + width + 1 + k + 1), dtype=np.float32)
+        self.cin[:, mp + width] = 1.0
+        self.cin[:, -1] = 1.0
+        self.cin0 = self.cin[:, : mp + width + 1]  # the first step's cell input: h is still zero
+        self.x, self.x1 = self.cin[:, mp : mp + width], self.cin[:, mp : mp + width + 1]
+        self.h, self.h1 = self.cin[:, mp + width + 1 : -1], self.cin[:, mp + width + 1 :]
+        self.incoming = self.cin[:, :mp].reshape(rows, ports, m)
+        assert np.shares_memory(self.incoming, self.cin)
+        # hidden activations with a ones column; a ReLU over the whole buffer keeps it
+        self.hid = tuple(np.ones((rows, cfg.hidden + 1), dtype=np.float32) for _ in range(2))
+        self.msg = tuple(np.zeros((rows, mp), dtype=np.float32) for _ in range(2))  # by step parity
+        self.dx = np.zeros((rows, width), dtype=np.float32)
+        self.c, self.tmp = np.zeros((rows, k), dtype=np.float32), np.zeros((rows, k), dtype=np.float32)
+        self.gates = np.zeros((rows, 4 * k), dtype=np.float32)
+        half = np.concatenate([np.ones(k), np.full(3 * k, 0.5)]).astype(np.float32)
+        self.scale, self.shift = np.tile(half, (rows, 1)), np.tile(1.0 - half, (rows, 1))
+
+
+class CompiledPlan:
+    """A :class:`ModularGNN` forward for one graph of one design, compiled to a flat list of NumPy calls.
+
+    Each module type present runs on its own rows (no padding across types).
+    Every linear layer is one ``matmul`` into a preallocated buffer, with
+    its bias folded in as a weight row that a constant ones column of the
+    input multiplies. A type's cell input buffer (:class:`_TypeBuffers`)
+    is written in place by the message gather, the MLPs and the cell, so
+    all gates are one matmul without a concatenation. The gate columns are
+    reordered to (g, i, o, f) with the sigmoid gates' weights halved
+    (exact), so one ``tanh`` over all gates and one affine map give
+    ``sigmoid(z) = 0.5 + 0.5 tanh(z / 2)``; the first step skips the zero
+    state (h rows and the forget gate). Work no output depends on is left
+    out: in the last step, the cell and update of types without outputs
+    (the policy's body) and the messages only they read. A type's
+    messages for the next step are computed right after its update (into
+    the other of two buffers), so weights used twice are read again while
+    more likely still in cache (at batch 1 the forward is bound by fetching
+    the weights, a few MB at the paper's sizes). The means equal the module's forward to float32
+    rounding (tests: within 1e-5).
+
+    ``inputs[t]`` [n_t, in_t] are buffer views the caller writes into; a
+    call returns :attr:`output`, the means of all output types (type ``t``
+    at ``output_slices[t]``, [n_t * out_t] row-major), overwritten by the
+    next call.
+    """
+
+    def __init__(self, gnn: ModularGNN, graph: GraphBatch) -> None:
+        if graph.num_graphs != 1:
+            raise ValueError("a CompiledPlan runs one graph")
+        self.config = cfg = gnn.config
+        self.types = types = [t for t in gnn.catalog.names if graph.num_modules[t] > 0]
+        k = cfg.lstm_hidden
+        out_types = [t for t in types if gnn.net(t).out is not None and gnn.out_dims[t] > 0]
+        sources = _sources(graph, types)
+        # liveness, last step first: a type's cell runs in a step if its state is needed after it
+        live = set(out_types)
+        running: list[set[str]] = []
+        for _ in range(cfg.n_int):
+            running.append(set(live))
+            live |= {s for t in live for s in sources[t]}
+        running.reverse()
+        sends = [{s for t in run for s in sources[t]} for run in running]  # senders read in each step
+        nets = {t: gnn.net(t) for t in types}
+        buf = {t: _TypeBuffers(graph.num_modules[t], gnn.in_dims[t], graph.num_ports[t], cfg) for t in types}
+        self.inputs = {t: buf[t].inp[:, :-1] for t in types}
+        self.output = np.zeros(sum(graph.num_modules[t] * gnn.out_dims[t] for t in out_types), dtype=np.float32)
+        self.output_slices: dict[str, slice] = {}
+        ops: list[Op] = []
+        msg_w = {t: _put(_with_bias(nets[t].msg)) for t in types if any(t in s for s in sends)}
+        mlps = {t: {name: _mlp_weights(seq) for name, seq in (("inp", nets[t].inp), ("update", nets[t].update))}
+                for t in types}
+        cells = {t: _cell_weights(nets[t].cell, graph.num_ports[t] * cfg.message, cfg.internal, k) for t in types}
+        at = 0
+
+        def messages(t: str, parity: int) -> None:
+            b = buf[t]
+            ops.extend([partial(np.matmul, b.x1, msg_w[t], out=b.msg[parity]),
+                        partial(np.tanh, b.msg[parity], out=b.msg[parity])])
+
+        def outputs(t: str) -> None:
+            nonlocal at
+            net, rows, width = nets[t], graph.num_modules[t], gnn.out_dims[t]
+            assert net.out is not None
+            self.output_slices[t] = slice(at, at + rows * width)
+            out = self.output[at : at + rows * width].reshape(rows, width)
+            _mlp_ops(ops, _mlp_weights(net.out, keep=width), buf[t].x1, buf[t].hid, out)
+            at += rows * width
+
+        for t in types:
+            if t in live:
+                _mlp_ops(ops, mlps[t]["inp"], buf[t].inp, buf[t].hid, buf[t].x)
+                if cfg.n_int and t in sends[0]:
+                    messages(t, 0)
+                if not cfg.n_int and t in out_types:
+                    outputs(t)
+        for step, run in enumerate(running):
+            for t in (t for t in types if t in run):
+                b = buf[t]
+                for s, (rows, ports, slots) in sources[t].items():
+                    ops.append(_copy_op(b.incoming, buf[s].msg[step % 2].reshape(-1, cfg.message), rows, ports, slots))
+                ops += _cell_ops(b, *cells[t], k, first=step == 0)
+                _mlp_ops(ops, mlps[t]["update"], b.h1, b.hid, b.dx)
+                ops.append(partial(np.add, b.x, b.dx, out=b.x))
+                if step + 1 < cfg.n_int and t in sends[step + 1]:
+                    messages(t, (step + 1) % 2)
+                if step + 1 == cfg.n_int and t in out_types:
+                    outputs(t)
+        self._ops = ops
+        self.num_ops = len(ops)
+        self.matmul_flops = sum(2 * op.args[0].shape[0] * op.args[1].shape[0] * op.args[1].shape[1] for op in ops
+                                if isinstance(op, partial) and op.func is np.matmul)
+        """Multiply-add FLOPs of the matmuls of one call (biases included as a weight row)."""
+
+    def __call__(self) -> np.ndarray:
+        """Run the forward; returns :attr:`output`."""
+        for op in self._ops:
+            op()
+        return self.output
+
+
+_TINY = np.finfo(np.float32).tiny
+
+
+def _put(a: np.ndarray) -> np.ndarray:
+    """Weights as a contiguous float32 array, subnormal values flushed to zero.
+
+    Weight decay leaves many subnormal weights in a trained checkpoint (6% of
+    the shipped policy's), and a matmul that meets them runs up to 30x slower
+    (the CPU handles each in microcode). Zeroing them changes a mean by less
+    than 1e-36.
+    """
+    w = np.array(a, dtype=np.float32)  # a copy
+    w[np.abs(w) < _TINY] = 0.0
+    return w
+
+
+def _mlp_weights(seq: nn.Module, keep: int | None = None) -> list[np.ndarray]:
+    """An MLP's layers as [in + 1, out] arrays; ``keep``: only the last layer's first outputs (the means)."""
+    layers = [_with_bias(lin) for lin in _linears_of(seq)]
+    if keep is not None:
+        layers[-1] = layers[-1][:, :keep]
+    return [_put(w) for w in layers]
+
+
+def _mlp_ops(ops: list[Op], layers: list[np.ndarray], x: np.ndarray, hidden: tuple[np.ndarray, ...],
+             out: np.ndarray) -> None:
+    """Append a ReLU MLP: ``x`` (ending in a ones column) -> ``out`` through the ``hidden`` buffers."""
+    for i, w in enumerate(layers):
+        if i == len(layers) - 1:
+            ops.append(partial(np.matmul, x, w, out=out))
+        else:
+            h = hidden[i % 2]
+            ops += [partial(np.matmul, x, w, out=h[:, : w.shape[1]]), partial(np.maximum, h, _ZERO, out=h)]
+            x = h
+
+
+def _cell_weights(cell: nn.Linear, mp: int, width: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """A cell's weights for the rows [incoming | x | 1 | h | 1], gate columns (g, i, o, f), sigmoid gates halved.
+
+    The second array is a view of the first for the first step: no h rows, no forget gate.
+    """
+    wt = cell.weight.detach().t().numpy()
+    full = np.zeros((mp + width + 1 + k + 1, 4 * k), dtype=np.float32)
+    full[: mp + width] = wt[: mp + width]
+    full[mp + width] = cell.bias.detach().numpy()
+    full[mp + width + 1 : mp + width + 1 + k] = wt[mp + width :]
+    i, f, g, o = (np.arange(j * k, (j + 1) * k) for j in range(4))
+    full = full[:, np.concatenate([g, i, o, f])]
+    full[:, k:] *= 0.5
+    full = _put(full)
+    return full, full[: mp + width + 1, : 3 * k]
+def _sources(graph: GraphBatch, types: list[str]) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """Per receiving type, per sending type: (rows, ports, sender's message slot) of each connected port."""
+    out: dict[str, dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+    for t in types:
+        src = graph.incoming_src[t].numpy().reshape(graph.num_modules[t], graph.num_ports[t])
+        per = {}
+        for s in types:
+            off, size = graph.slot_offset[s], graph.num_modules[s] * graph.num_ports[s]
+            rows, ports = np.nonzero((src >= off) & (src < off + size))
+            if len(rows):
+                per[s] = (rows, ports, src[rows, ports] - off)
+        out[t] = per
+    return out
+
+
+def _cell_ops(b: _TypeBuffers, w: np.ndarray, w_first: np.ndarray, k: int, first: bool) -> list[Op]:
+    """One LSTM-style cell: gates (g, i, o, f), then c and h (h written into the cell input buffer)."""
+    if first:  # c = i * g, h = o * tanh(c)
+        g, x, w, scale, shift = b.gates[:, : 3 * k], b.cin0, w_first, b.scale[:, : 3 * k], b.shift[:, : 3 * k]
+    else:
+        g, x, scale, shift = b.gates, b.cin, b.scale, b.shift
+    c, tmp = b.c, b.tmp
+    ops: list[Op] = [partial(np.matmul, x, w, out=g), partial(np.tanh, g, out=g),
+                     partial(np.multiply, g, scale, out=g), partial(np.add, g, shift, out=g)]
+    tanh_g, sig_i, sig_o = g[:, :k], g[:, k : 2 * k], g[:, 2 * k : 3 * k]
+    if first:
+        ops.append(partial(np.multiply, sig_i, tanh_g, out=c))
+    else:
+        ops += [partial(np.multiply, c, g[:, 3 * k :], out=c), partial(np.multiply, sig_i, tanh_g, out=tmp),
+                partial(np.add, c, tmp, out=c)]
+    ops += [partial(np.tanh, c, out=tmp), partial(np.multiply, sig_o, tmp, out=b.h)]
+    return ops
+
+
 class PolicyRunner:
     """One policy instance for one design (see the module docstring).
 
@@ -344,15 +605,17 @@ class PolicyRunner:
         self._views = {t: x.numpy() for t, x in self._inputs.items()}
         tpl = self._graph.templates[0]
         self._rows = [(m.type, int(tpl.rank[i])) for i, m in enumerate(design.modules)]
-        self._plan: NumpyPlan | None = None
+        self._plan: CompiledPlan | None = None
         if isinstance(self.net, ModularGNN):
-            plan = DesignPlan(self.net, self._graph)
-            self._plan = NumpyPlan(plan)
-            # per module: a view into the plan's input buffer, and where its means come out
-            buf = self._plan.inputs
-            self._slots = [buf[plan.types.index(t), r, : self._in_dims[t]] for t, r in self._rows]
-            self._out_at = [(plan.out_types.index(t), r, self._out_dims[t]) if t in plan.out_types else None
-                            for t, r in self._rows]
+            plan = self._plan = CompiledPlan(self.net, self._graph)
+            # per module: a view into the plan's input buffer, and where its means lie in plan.output
+            self._slots = [plan.inputs[t][r] for t, r in self._rows]
+            spans = []
+            for t, r in self._rows:
+                at = plan.output_slices.get(t)
+                d = self._out_dims[t]
+                spans.append(slice(0, 0) if at is None else slice(at.start + r * d, at.start + (r + 1) * d))
+            self._spans = spans
 
     def act(self, inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Per-module inputs (design order, :func:`policy.layouts.policy_inputs`) -> mean outputs.
@@ -384,11 +647,8 @@ class PolicyRunner:
                 view[...] = x
         except ValueError as exc:
             raise PolicyInputError(f"policy input of the wrong size for {self.design.label()}: {exc}") from exc
-        means = self._plan()
-        empty = np.zeros(0, dtype=np.float32)
-        result = [empty.copy() if at is None or means is None else means[at[0], at[1], : at[2]].copy()
-                  for at in self._out_at]
-        return self._checked(result, means is None or bool(np.isfinite(np.concatenate(result)).all()))
+        means = self._plan().copy()
+        return self._checked([means[s] for s in self._spans], bool(np.isfinite(means).all()))
 
     def _checked(self, result: list[np.ndarray], finite: bool) -> list[np.ndarray]:
         assert self.design is not None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -12,8 +14,9 @@ from modules_hw.catalog import DEFAULT_CATALOG as CAT
 from modules_hw.design import Design, all_designs
 from policy.checkpoint import CheckpointError, fresh_policy_checkpoint, load_checkpoint, make_manifest
 from policy.gnn import GNNConfig, ModularGNN
-from policy.layouts import policy_in_dims, policy_inputs, policy_out_dims
-from policy.runtime import PolicyInputError, PolicyOutputError, PolicyRunner
+from policy.graph import GraphBatch
+from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_inputs, policy_out_dims
+from policy.runtime import CompiledPlan, PolicyInputError, PolicyOutputError, PolicyRunner
 from policy.train_model import build_core
 
 TINY = GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32, mlp_layers=2)
@@ -101,3 +104,62 @@ def test_shipped_policy_plan_matches_the_module_forward() -> None:
             inputs = _inputs(design, seed)
             for a, b in zip(runner.act(inputs), _reference(net, runner, inputs), strict=True):
                 np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("config", [GNNConfig.policy(), replace(TINY, n_int=1), replace(TINY, n_int=3, mlp_layers=1),
+                                    replace(TINY, mlp_layers=0)], ids=["paper", "n_int1", "n_int3", "linear"])
+def test_compiled_plan_matches_the_module_across_calls(config: GNNConfig) -> None:
+    """Slice and scatter gathers, empty ports, three types; buffers reused across calls keep nothing stale."""
+    torch.manual_seed(1)
+    net = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), config).eval()
+    base = PolicyRunner.from_checkpoint((net, make_manifest("policy", "gnn", CAT, config)))
+    for name in ["llllll", "lwllwl", "wnwwnw", "lnwwnl", "lllwww"]:
+        runner = base.for_design(Design.from_name(name))
+        for seed in (0, 1, 0):
+            inputs = _inputs(runner.design, seed)  # type: ignore[arg-type]
+            for a, b in zip(runner.act(inputs), _reference(net, runner, inputs), strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_plan_with_outputs_on_every_type() -> None:
+    """The model's sizes: the body has outputs too, so no step's work is left out."""
+    torch.manual_seed(2)
+    net = ModularGNN(CAT, model_in_dims(CAT), model_out_dims(CAT), TINY).eval()
+    graph = GraphBatch.repeat(Design.from_name("lwwwwl"), 1)
+    plan = CompiledPlan(net, graph)
+    gen = torch.Generator().manual_seed(0)
+    inputs = {t: torch.randn(graph.num_modules[t], model_in_dims(CAT)[t], generator=gen) for t in CAT.names}
+    for t in plan.types:
+        plan.inputs[t][...] = inputs[t].numpy()
+    out = plan()
+    with torch.no_grad():
+        ref = net(graph, inputs)
+    assert set(plan.output_slices) == set(plan.types) == {"body", "leg", "wheel"}
+    for t, at in plan.output_slices.items():
+        np.testing.assert_allclose(out[at].reshape(graph.num_modules[t], -1), ref[t][0].numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_plan_leaves_out_the_bodys_last_update() -> None:
+    """For the policy (body without outputs) the last step needs only the body's messages and the legs' cells."""
+    net = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), TINY).eval()
+    plan = CompiledPlan(net, GraphBatch.repeat(Design.from_name("llllll"), 1))
+    rows = [op.args[0].shape[0] for op in plan._ops if isinstance(op, partial) and op.func is np.matmul]
+    # body (1 row): input MLP 3, messages 2, cell 1, update MLP 3; legs (6 rows): 3 + 1 + 2 x (1 + 3) + output 3
+    assert (rows.count(1), rows.count(6)) == (9, 15)
+
+
+def test_subnormal_weights_are_flushed_without_changing_the_means() -> None:
+    """Subnormal weights (weight decay leaves many) are zeroed in the plan: same means, no slow float path."""
+    torch.manual_seed(3)
+    net = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), TINY).eval()
+    tiny = float(np.finfo(np.float32).tiny)
+    with torch.no_grad():
+        for p in net.parameters():
+            p[torch.rand(p.shape) < 0.3] = tiny / 4
+    runner = PolicyRunner.from_checkpoint((net, make_manifest("policy", "gnn", CAT, TINY)), Design.from_name("lwllwl"))
+    inputs = _inputs(runner.design)  # type: ignore[arg-type]
+    for a, b in zip(runner.act(inputs), _reference(net, runner, inputs), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    weights = [a for op in runner._plan._ops if isinstance(op, partial) and op.func is np.matmul  # type: ignore[union-attr]
+               for a in op.args[1:2]]
+    assert weights and not any(((w != 0) & (np.abs(w) < tiny)).any() for w in weights)
