@@ -303,7 +303,6 @@ class NumpyPlan:
 Op = Callable[[], object]
 """One precomputed NumPy call of a :class:`CompiledPlan` (buffers bound in)."""
 
-_ZERO = np.float32(0.0)
 
 
 def _linears_of(seq: nn.Module) -> list[nn.Linear]:
@@ -361,8 +360,10 @@ class _TypeBuffers:
         self.h, self.h1 = self.cin[:, mp + width + 1 : -1], self.cin[:, mp + width + 1 :]
         self.incoming = self.cin[:, :mp].reshape(rows, ports, m)
         assert np.shares_memory(self.incoming, self.cin)
-        # hidden activations with a ones column; a ReLU over the whole buffer keeps it
+        # hidden activations with a ones column; a ReLU over the whole buffer keeps it (against an array
+        # of zeros: NumPy's array-array loop is about twice as fast as the one with a scalar)
         self.hid = tuple(np.ones((rows, cfg.hidden + 1), dtype=np.float32) for _ in range(2))
+        self.zeros = np.zeros((rows, cfg.hidden + 1), dtype=np.float32)
         self.msg = tuple(np.zeros((rows, mp), dtype=np.float32) for _ in range(2))  # by step parity
         self.dx = np.zeros((rows, width), dtype=np.float32)
         self.c, self.tmp = np.zeros((rows, k), dtype=np.float32), np.zeros((rows, k), dtype=np.float32)
@@ -437,12 +438,12 @@ class CompiledPlan:
             assert net.out is not None
             self.output_slices[t] = slice(at, at + rows * width)
             out = self.output[at : at + rows * width].reshape(rows, width)
-            _mlp_ops(ops, _mlp_weights(net.out, keep=width), buf[t].x1, buf[t].hid, out)
+            _mlp_ops(ops, _mlp_weights(net.out, keep=width), buf[t].x1, buf[t], out)
             at += rows * width
 
         for t in types:
             if t in live:
-                _mlp_ops(ops, mlps[t]["inp"], buf[t].inp, buf[t].hid, buf[t].x)
+                _mlp_ops(ops, mlps[t]["inp"], buf[t].inp, buf[t], buf[t].x)
                 if cfg.n_int and t in sends[0]:
                     messages(t, 0)
                 if not cfg.n_int and t in out_types:
@@ -453,7 +454,7 @@ class CompiledPlan:
                 for s, (rows, ports, slots) in sources[t].items():
                     ops.append(_copy_op(b.incoming, buf[s].msg[step % 2].reshape(-1, cfg.message), rows, ports, slots))
                 ops += _cell_ops(b, *cells[t], k, first=step == 0)
-                _mlp_ops(ops, mlps[t]["update"], b.h1, b.hid, b.dx)
+                _mlp_ops(ops, mlps[t]["update"], b.h1, b, b.dx)
                 ops.append(partial(np.add, b.x, b.dx, out=b.x))
                 if step + 1 < cfg.n_int and t in sends[step + 1]:
                     messages(t, (step + 1) % 2)
@@ -496,15 +497,14 @@ def _mlp_weights(seq: nn.Module, keep: int | None = None) -> list[np.ndarray]:
     return [_put(w) for w in layers]
 
 
-def _mlp_ops(ops: list[Op], layers: list[np.ndarray], x: np.ndarray, hidden: tuple[np.ndarray, ...],
-             out: np.ndarray) -> None:
-    """Append a ReLU MLP: ``x`` (ending in a ones column) -> ``out`` through the ``hidden`` buffers."""
+def _mlp_ops(ops: list[Op], layers: list[np.ndarray], x: np.ndarray, b: _TypeBuffers, out: np.ndarray) -> None:
+    """Append a ReLU MLP: ``x`` (ending in a ones column) -> ``out`` through the hidden buffers of ``b``."""
     for i, w in enumerate(layers):
         if i == len(layers) - 1:
             ops.append(partial(np.matmul, x, w, out=out))
         else:
-            h = hidden[i % 2]
-            ops += [partial(np.matmul, x, w, out=h[:, : w.shape[1]]), partial(np.maximum, h, _ZERO, out=h)]
+            h = b.hid[i % 2]
+            ops += [partial(np.matmul, x, w, out=h[:, : w.shape[1]]), partial(np.maximum, h, b.zeros, out=h)]
             x = h
 
 
