@@ -8,7 +8,10 @@ Figures (same run, same weights, same thread count):
   (one design at a time, module by module, gradients accumulated: the
   authors' approach);
 - inference latency for llllll at batch 1 (policy sizes: hidden 250):
-  PolicyRunner.act vs the loop under inference_mode;
+  PolicyRunner.act vs its previous path (the stacked NumpyPlan), the
+  per-type FrozenGNN path and the loop under inference_mode, with the
+  runner's NumPy calls and matmul FLOPs per forward; the same for the
+  shipped policy checkpoint (hidden 96);
 - at batch 500, the matmul FLOP/s the vectorised step achieves as a
   fraction of this machine's dense matmul rate, measured in the same run.
 
@@ -32,6 +35,7 @@ import os
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -39,22 +43,27 @@ from torch import nn
 
 from modules_hw.catalog import DEFAULT_CATALOG as CAT
 from modules_hw.design import TRAINING_DESIGNS, Design
-from policy.checkpoint import make_manifest
+from policy.checkpoint import load_checkpoint, make_manifest
 from policy.gnn import GNNConfig, ModularGNN, loop_forward
 from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_inputs, policy_out_dims
-from policy.runtime import FrozenGNN, PolicyRunner
+from policy.runtime import DesignPlan, FrozenGNN, NumpyPlan, PolicyRunner
 
 CLOCK: Callable[[], float] = time.perf_counter
 
 
-def paired(fns: list[Callable[[], object]], repeats: int) -> list[float]:
-    """Median time [s] of each function (on :data:`CLOCK`), timed in alternation so load changes hit all alike."""
+def paired(fns: list[Callable[[], object]], repeats: int, before: Callable[[], object] | None = None) -> list[float]:
+    """Median time [s] of each function (on :data:`CLOCK`), timed in alternation so load changes hit all alike.
+
+    ``before`` runs untimed before each timed call.
+    """
     for fn in fns:
         fn()
     times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
         for fn, ts in zip(fns, times, strict=True):
+            if before is not None:
+                before()
             t = CLOCK()
             fn()
             ts.append(CLOCK() - t)
@@ -135,15 +144,16 @@ def check_same(work: Workload) -> float:
     return diff
 
 
-def inference(threads: int, repeats: int) -> tuple[float, float, float]:
-    """(runner, loop, per-type FrozenGNN) latency [s] for llllll at batch 1 with the policy sizes.
+def inference(net: ModularGNN, repeats: int) -> dict[str, float]:
+    """Latency [s] of llllll at batch 1 with ``net``'s weights, timed in alternation.
 
-    The FrozenGNN figure is the runner's earlier path (one pass per type
-    over the graph's index tensors, same copies in and out), for a ratio
-    measured in the same run as the runner's static plan.
+    ``runner``: PolicyRunner.act (its CompiledPlan); ``previous``: the
+    runner's previous path (the stacked, zero-padded NumpyPlan) with the
+    same copies in and out, for a ratio measured in the same run; ``frozen``:
+    the older per-type FrozenGNN path; ``loop``: the per-module loop under
+    inference_mode. Also ``ops`` and ``flops``: NumPy calls and matmul
+    FLOPs of one CompiledPlan forward.
     """
-    torch.manual_seed(0)
-    net = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), GNNConfig.policy()).eval()
     design = Design.from_name("llllll")
     runner = PolicyRunner.from_checkpoint((net, make_manifest("policy", "gnn", CAT, net.config)), design)
     rng = np.random.default_rng(0)
@@ -166,12 +176,51 @@ def inference(threads: int, repeats: int) -> tuple[float, float, float]:
             means = {t: v.numpy() for t, v in frozen(graph, typed).items()}
         [means[m.type][rank[i]].copy() for i, m in enumerate(design.modules)]
 
-    for _ in range(50):
+    stacked = DesignPlan(net, graph)
+    old = NumpyPlan(stacked)
+    slots = [old.inputs[stacked.types.index(m.type), rank[i], : x.shape[0]] for i, (m, x) in
+             enumerate(zip(design.modules, inputs, strict=True))]
+    out_at = [(stacked.out_types.index(m.type), rank[i]) if m.type in stacked.out_types else None
+              for i, m in enumerate(design.modules)]
+
+    def previous() -> None:
+        for view, x in zip(slots, inputs, strict=True):
+            view[...] = x
+        means = old()
+        assert means is not None
+        result = [np.zeros(0, np.float32) if at is None else means[at[0], at[1]].copy() for at in out_at]
+        bool(np.isfinite(np.concatenate(result)).all())
+
+    def act() -> None:
         runner.act(inputs)
-        loop()
-        per_type()
-    tr, tl, tf = paired([lambda: runner.act(inputs), loop, per_type], max(repeats * 200, 400))
-    return tr, tl, tf
+
+    fns: list[Callable[[], object]] = [act, previous, per_type, loop]
+    for _ in range(50):
+        for fn in fns:
+            fn()
+    tr, tp, tf, tl = paired(fns, max(repeats * 200, 400))
+    cold_r, cold_p = paired([act, previous], max(repeats * 40, 100), before=_evict)
+    plan = runner._plan
+    assert plan is not None
+    return {"runner": tr, "previous": tp, "frozen": tf, "loop": tl, "cold_runner": cold_r,
+            "cold_previous": cold_p, "ops": plan.num_ops, "flops": plan.matmul_flops}
+
+
+_EVICT = np.ones(16 << 20, dtype=np.float32)
+
+
+def _evict() -> None:
+    """Read 64 MB (more than the L3 cache), as a control tick's other work does between two forwards."""
+    _EVICT.sum()
+
+
+def shipped_policy() -> ModularGNN | None:
+    """The shipped policy checkpoint's network (hidden 96), None where it cannot be loaded."""
+    try:
+        net, _ = load_checkpoint(Path(__file__).resolve().parents[1] / "robotd" / "assets" / "policy", kind="policy")
+    except (OSError, ValueError):
+        return None
+    return net if isinstance(net, ModularGNN) else None
 
 
 def _load() -> str:
@@ -215,9 +264,25 @@ def main() -> None:
             print(f"batch 500: {flops / 1e9:.1f} GFLOP per step (matmuls, fwd + bwd); vectorised "
                   f"{flops / tv / 1e9:.1f} GFLOP/s = {flops / tv / rate:.0%} of the matmul rate; "
                   f"loop {flops / tl / 1e9:.1f} GFLOP/s = {flops / tl / rate:.0%}")
-    tr, tl, tf = inference(args.threads, args.repeats)
-    print(f"inference llllll batch 1 (policy, hidden 250): runner {tr * 1e3:.3f} ms, loop {tl * 1e3:.3f} ms, "
-          f"speedup {tl / tr:.2f}x; per-type FrozenGNN path {tf * 1e3:.3f} ms (runner / that {tr / tf:.2f})")
+    torch.manual_seed(0)
+    policy = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), GNNConfig.policy()).eval()
+    inf = inference(policy, args.repeats)
+    tr = inf["runner"]
+    print(f"inference llllll batch 1 (policy, hidden 250): runner {tr * 1e3:.3f} ms, loop {inf['loop'] * 1e3:.3f} ms, "
+          f"speedup {inf['loop'] / tr:.2f}x; previous runner path (stacked NumpyPlan) {inf['previous'] * 1e3:.3f} ms "
+          f"(runner / that {tr / inf['previous']:.2f}); per-type FrozenGNN path {inf['frozen'] * 1e3:.3f} ms "
+          f"(runner / that {tr / inf['frozen']:.2f})")
+    print(f"inference llllll batch 1: {inf['ops']:.0f} NumPy calls, {inf['flops'] / 1e6:.2f} MFLOP of matmuls per "
+          f"forward = {inf['flops'] / tr / 1e9:.1f} GFLOP/s ({inf['flops'] / tr / rate:.0%} of the dense matmul rate); "
+          f"caches evicted before each call: runner {inf['cold_runner'] * 1e3:.3f} ms, previous path "
+          f"{inf['cold_previous'] * 1e3:.3f} ms (runner / that {inf['cold_runner'] / inf['cold_previous']:.2f})")
+    shipped = shipped_policy()
+    if shipped is not None:
+        sh = inference(shipped, args.repeats)
+        print(f"inference llllll batch 1 (shipped policy, hidden {shipped.config.hidden}): runner "
+              f"{sh['runner'] * 1e3:.3f} ms, previous runner path {sh['previous'] * 1e3:.3f} ms "
+              f"(runner / that {sh['runner'] / sh['previous']:.2f}), loop {sh['loop'] * 1e3:.3f} ms; caches evicted: "
+              f"runner {sh['cold_runner'] * 1e3:.3f} ms, previous {sh['cold_previous'] * 1e3:.3f} ms")
     print(f"load average {_load()}")
     print(f"targets: batch 500 {fraction:.0%} of the matmul rate (target >= 70%): {_met(fraction >= 0.7)}; "
           f"batch 32 {speedups[32]:.2f}x the loop (target >= 5x): {_met(speedups[32] >= 5)}; "
