@@ -117,11 +117,21 @@ class DDPConfig:
     reg_factor: float = 2.0
     """Tassa's delta_0 of the quadratic regularisation schedule."""
     relinearize_tol: float = 1e-4
-    """Convergence test per trajectory: once an accepted step lowers its cost by less than this
-    fraction, the trajectory is left as it is (no more linearisation, backward or forward passes).
+    """Once an accepted step lowers a trajectory's cost by less than this fraction, its Jacobians
+    are kept for the next iterations (no new linearisation) and, unless ``converge_tol`` is
+    smaller, the trajectory is left as it is (no more linearisation, backward or forward passes).
 
     A rejected step leaves a trajectory unchanged, so it is retried (larger
     regularisation) with the same, still exact, Jacobians. 0: never stop early.
+    """
+    converge_tol: float | None = None
+    """A trajectory is left alone once an accepted step lowers its cost by less than this fraction.
+
+    Between ``converge_tol`` and ``relinearize_tol`` it keeps refining on the
+    Jacobians of its last linearisation (backward and forward passes only;
+    near the optimum they barely change); a step on such kept Jacobians that
+    is rejected relinearises at the current trajectory instead of growing
+    the regularisation. None: the same as ``relinearize_tol``.
     """
     backward_retries: int = 8
     """Backward passes tried with growing mu before giving up on a trajectory this iteration."""
@@ -137,6 +147,13 @@ class DDPConfig:
     def __post_init__(self) -> None:
         if self.iterations < 0 or not self.alphas or self.lower >= self.upper:
             raise DDPError(f"DDP config needs iterations >= 0, some alphas and lower < upper: {self}")
+        if self.converge_tol is not None and not 0 <= self.converge_tol <= self.relinearize_tol:
+            raise DDPError(f"converge_tol must lie in [0, relinearize_tol], got {self.converge_tol}")
+
+    @property
+    def stop_tol(self) -> float:
+        """The convergence tolerance in effect (``converge_tol`` or ``relinearize_tol``)."""
+        return self.relinearize_tol if self.converge_tol is None else self.converge_tol
 
 
 @dataclass
@@ -381,6 +398,8 @@ class _State:
     b: Tensor
     fresh: Tensor
     """Needs new Jacobians (its last step changed it by more than the tolerance)."""
+    stale: Tensor
+    """Its Jacobians were taken at an earlier trajectory (kept under ``relinearize_tol``)."""
     done: Tensor
     """Converged: its last accepted step improved it by less than the tolerance; left alone."""
 
@@ -426,7 +445,7 @@ def solve(
     flags = torch.ones(batch, dtype=torch.bool, device=dev)
     st = _State(x, u, j, mu, torch.ones_like(mu), torch.zeros_like(u, dtype=cfg.dtype),
                 torch.zeros(*u.shape, n, dtype=cfg.dtype, device=dev), torch.empty(0), torch.empty(0),
-                flags, ~flags)
+                flags, ~flags, ~flags)
     history, accepted = [j.clone()], []
     for _ in range(cfg.iterations):
         accepted.append(_iterate(setup, st, clock))
@@ -461,12 +480,19 @@ def _iterate(s: _Setup, st: _State, clock: dict[str, float]) -> Tensor:
         j_best = js[best, cols]
         ok = (j_best < j) & gains.ok
         small = (j - j_best) <= cfg.relinearize_tol * j.abs()
+        tiny = (j - j_best) <= cfg.stop_tol * j.abs()
+        stale = st.stale[idx]
         st.x[:, idx] = torch.where(ok[None, :, None], xs[best, :, cols].transpose(0, 1), x)
         st.u[:, idx] = torch.where(ok[None, :, None], us[best, :, cols].transpose(0, 1), u)
         st.j[idx] = torch.where(ok, j_best, j)
-        st.mu[idx], st.delta[idx] = _update_reg(mu, delta, ~ok, cfg)
+        mu_new, delta_new = _update_reg(mu, delta, ~ok, cfg)
+        keep_reg = ~ok & stale  # rejected on kept Jacobians: relinearise rather than regularise more
+        st.mu[idx] = torch.where(keep_reg, mu, mu_new)
+        st.delta[idx] = torch.where(keep_reg, delta, delta_new)
         st.k[:, idx], st.gain[:, idx] = gains.k, gains.K
-        st.fresh[idx], st.done[idx], take[idx] = ok & ~small, ok & small, ok
+        st.fresh[idx] = (ok & ~small) | keep_reg
+        st.stale[idx] = ok & small & ~tiny
+        st.done[idx], take[idx] = ok & tiny, ok
     clock["linearize"] += t1 - t0
     clock["cost"] += t2 - t1
     clock["backward"] += t3 - t2

@@ -199,3 +199,16 @@ def test_jacobians_are_reused_only_for_unchanged_or_converged_trajectories() -> 
     assert reuse.timings["linearized_points"] < expected
     assert ((reuse.history[1:] - reuse.history[:-1]) <= 0).all()
     assert torch.allclose(reuse.cost, exact.cost, rtol=2e-2)
+
+
+def test_refining_on_kept_jacobians_ends_lower_with_fewer_linearisations() -> None:
+    f, cost, x0, u0 = _mlp_problem(batch=8, seed=3)
+    stop = solve(f, cost, x0, u0, DDPConfig(iterations=10, relinearize_tol=1e-2))
+    refine = solve(f, cost, x0, u0, DDPConfig(iterations=10, relinearize_tol=1e-2, converge_tol=1e-9))
+    exact = solve(f, cost, x0, u0, DDPConfig(iterations=10, relinearize_tol=1e-9))
+    assert ((refine.history[1:] - refine.history[:-1]) <= 0).all()
+    assert (refine.cost <= stop.cost).all() and (refine.cost < stop.cost).any()
+    assert refine.timings["linearized_points"] < exact.timings["linearized_points"]
+    assert torch.allclose(cost.value(rollout(f, x0, refine.u), refine.u), refine.cost)
+    with pytest.raises(DDPError, match="converge_tol"):
+        DDPConfig(relinearize_tol=1e-4, converge_tol=1e-3)
