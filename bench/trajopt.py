@@ -190,6 +190,9 @@ def main() -> None:
     ap.add_argument("--linearisation", action="store_true", help="also time the ways to linearise")
     ap.add_argument("--plot", default="", help="write a PNG of cost per iteration and wall times here")
     ap.add_argument("--relinearize-tol", type=float, default=DDPConfig().relinearize_tol)
+    ap.add_argument("--converge-tol", type=float, default=1e-7,
+                    help="stop refining a trajectory below this relative gain (between it and "
+                         "--relinearize-tol: refine on kept Jacobians)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     design = Design.from_name(args.design)
@@ -207,7 +210,8 @@ def main() -> None:
         few = min(8, args.batch)
         z = rollout(f, x0[:few], torch.zeros(args.horizon, few, f.action_dim))[:-1].reshape(-1, f.state_dim)
         time_linearisation(f, z, 0.5 * torch.ones(z.shape[0], f.action_dim))
-    ddp = DDPConfig(iterations=args.iterations, relinearize_tol=args.relinearize_tol)
+    ddp = DDPConfig(iterations=args.iterations, relinearize_tol=args.relinearize_tol,
+                    converge_tol=min(args.converge_tol, args.relinearize_tol))
     cfg = PlanConfig(horizon=args.horizon, ddp=ddp, linearize=args.mode, chunk=args.chunk, low_precision=args.bf16)
     warm = PlanConfig(horizon=args.horizon, ddp=DDPConfig(iterations=1))
     plan(model, design, x0[:2], goals[:2], config=warm)  # first-call set-up, not timed
