@@ -83,20 +83,49 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
-CHUNK_ROWS = 512
+CHUNK_ROWS = 4096
 """Rows per block in :class:`_FusedMLP` (a block's hidden activations stay in a core's L2 cache)."""
+
+_ALIGN = 16
+"""Float32 entries per 64-byte cache line: the padded row width of the fused nodes' buffers."""
+
+
+def _padded(width: int) -> int:
+    """``width`` plus a column of ones (the bias column), rounded up to a cache line."""
+    return -(-(width + 1) // _ALIGN) * _ALIGN
+
+
+def _bias_folded(w: Tensor, b: Tensor) -> Tensor:
+    """``[w, b, 0...]`` [out, _padded(in)]: times a row ``[x, 1, 0...]`` it gives ``w x + b``."""
+    out, width = w.shape
+    wb = w.new_zeros(out, _padded(width))
+    wb[:, :width] = w
+    wb[:, width] = b
+    return wb
+
+
+def _ones_padded(rows: int, width: int, like: Tensor) -> Tensor:
+    """An uninitialised [rows, _padded(width)] buffer whose column ``width`` is 1 and the rest of the padding 0."""
+    buf = like.new_empty(rows, _padded(width))
+    tail = buf[:, width:]
+    row = like.new_zeros(1, tail.shape[1])
+    row[0, 0] = 1.0
+    tail.copy_(row.expand_as(tail))  # one pass (indexed assignment of a scalar column is several times slower)
+    return buf
 
 
 class _FusedMLP(torch.autograd.Function):
     """An :func:`mlp` on 2-D inputs as one autograd node with a hand-written backward.
 
-    Same arithmetic as the layer-by-layer ops (``addmm`` then in-place
-    ReLU), run over blocks of :data:`CHUNK_ROWS` rows through all layers
-    (into preallocated activation tensors), so each block's elementwise
-    work and next matmul read it from cache rather than memory; the
-    backward goes block by block too, accumulating the weight gradients
-    with ``addmm_``, applying each ReLU's mask in place and skipping the
-    input gradient when the input needs none. Not for ``torch.func``
+    Every layer's input is kept with a column of ones (rows padded to a
+    cache line), and the bias is that column of the layer's weight, so
+    each layer is one plain ``mm`` (no bias broadcast into the output) and
+    each weight's gradient, bias included, one ``addmm_``. The layers run
+    over blocks of :data:`CHUNK_ROWS` rows through all layers (into
+    preallocated activation tensors), so each block's elementwise work and
+    next matmul read it from cache rather than memory; the backward goes
+    block by block too, applying each ReLU's mask in place and skipping
+    the input gradient when the input needs none. Not for ``torch.func``
     transforms (:func:`run_mlp` falls back to plain ops there) nor double
     backward.
     """
@@ -104,18 +133,24 @@ class _FusedMLP(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, x: Tensor, *params: Tensor) -> Tensor:
         weights, biases = params[0::2], params[1::2]
+        folded = [_bias_folded(w, b) for w, b in zip(weights, biases, strict=True)]
         rows, last = x.shape[0], len(weights) - 1
-        acts = [x.new_empty(rows, w.shape[0]) for w in weights]
+        acts = [_ones_padded(rows, x.shape[1], x)]
+        acts[0][:, : x.shape[1]] = x
+        acts += [_ones_padded(rows, w.shape[0], x) for w in weights[:-1]]
+        out = x.new_empty(rows, weights[-1].shape[0])
         for s in range(0, rows, CHUNK_ROWS):
-            h = x[s : s + CHUNK_ROWS]
-            for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
-                out = acts[i][s : s + CHUNK_ROWS]
-                torch.addmm(b, h, w.t(), out=out)
-                if i < last:
-                    torch.relu_(out)
-                h = out
-        ctx.save_for_backward(x, *acts[:-1], *weights)
-        return acts[-1]
+            h = acts[0][s : s + CHUNK_ROWS]
+            for i, wb in enumerate(folded):
+                if i == last:
+                    torch.mm(h, wb.t(), out=out[s : s + CHUNK_ROWS])
+                    break
+                dst = acts[i + 1][s : s + CHUNK_ROWS, : wb.shape[0]]
+                torch.mm(h, wb.t(), out=dst)
+                torch.relu_(dst)
+                h = acts[i + 1][s : s + CHUNK_ROWS]
+        ctx.save_for_backward(*acts, *weights)
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -123,26 +158,116 @@ class _FusedMLP(torch.autograd.Function):
         saved = ctx.saved_tensors
         n = len(saved) // 2
         acts, weights = saved[:n], saved[n:]
-        grad_w = [torch.zeros_like(w) for w in weights]
-        grad_b = [w.new_zeros(w.shape[0]) for w in weights]
+        grad_wb = [w.new_zeros(w.shape[0], a.shape[1]) for w, a in zip(weights, acts, strict=True)]
         rows = acts[0].shape[0]
-        grad_x = acts[0].new_empty(acts[0].shape) if ctx.needs_input_grad[0] else None
+        grad_x = acts[0].new_empty(rows, weights[0].shape[1]) if ctx.needs_input_grad[0] else None
         for s in range(0, rows, CHUNK_ROWS):
             g = grad[s : s + CHUNK_ROWS]
             for i in reversed(range(n)):
                 a = acts[i][s : s + CHUNK_ROWS]
-                grad_w[i].addmm_(g.t(), a)
-                grad_b[i].add_(g.sum(0))
+                grad_wb[i].addmm_(g.t(), a)
                 if i > 0:
                     g = g.mm(weights[i])
-                    torch.ops.aten.threshold_backward.grad_input(g, a, 0, grad_input=g)
+                    torch.ops.aten.threshold_backward.grad_input(g, a[:, : g.shape[1]], 0, grad_input=g)
                 elif grad_x is not None:
                     torch.mm(g, weights[0], out=grad_x[s : s + CHUNK_ROWS])
-        return (grad_x, *(t for pair in zip(grad_w, grad_b, strict=True) for t in pair))
+        grads: list[Tensor | None] = [grad_x]
+        for w, gwb in zip(weights, grad_wb, strict=True):
+            width = w.shape[1]
+            grads += [gwb[:, :width].contiguous(), gwb[:, width].contiguous()]
+        return tuple(grads)
+
+
+class _FusedCell(torch.autograd.Function):
+    """The LSTM-style update cell (gates, new cell state, new hidden state) as one node with a hand-written backward.
+
+    ``cat([incoming, x, h])`` is written once into a buffer with a column
+    of ones so the gate pre-activations, bias included, are one ``mm``.
+    The ``g`` gate's rows of the weight are doubled so that one in-place
+    ``sigmoid`` over all four gates gives ``tanh(g) = 2 sigmoid(2 g) - 1``
+    too. ``first`` (zero hidden and cell state) skips the terms of ``h``
+    and ``c``. Same values as the plain ops within float rounding; not for
+    ``torch.func`` transforms nor double backward.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, incoming: Tensor, x: Tensor, h: Tensor, c: Tensor, w: Tensor, b: Tensor,
+                first: bool) -> tuple[Tensor, Tensor]:
+        hid = w.shape[0] // 4
+        pm, width = incoming.shape[1], incoming.shape[1] + x.shape[1]
+        k = width if first else w.shape[1]  # the first step's zero h contributes nothing
+        buf = _ones_padded(x.shape[0], k, x)
+        buf[:, :pm] = incoming
+        buf[:, pm:width] = x
+        if not first:
+            buf[:, width:k] = h
+        wb = _bias_folded(w[:, :k], b)
+        wb[2 * hid : 3 * hid] *= 2.0
+        gates = torch.mm(buf, wb.t()).sigmoid_()
+        si, sf, tg, so = gates.chunk(4, dim=-1)
+        tg.mul_(2.0).sub_(1.0)
+        c_new = si * tg if first else torch.addcmul(sf * c, si, tg)
+        tc = torch.tanh(c_new)
+        h_new = so * tc
+        ctx.first, ctx.split = first, (pm, width, k)
+        ctx.save_for_backward(buf, w, gates, c, tc)
+        return h_new, c_new
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, dh: Tensor, dc: Tensor) -> tuple[Tensor | None, ...]:
+        buf, w, gates, c, tc = ctx.saved_tensors
+        first = ctx.first
+        si, sf, tg, so = gates.chunk(4, dim=-1)
+        dgates = torch.empty_like(gates)
+        d_i, d_f, d_g, d_o = dgates.chunk(4, dim=-1)
+        # d_o = dh * tc * so * (1 - so); dct = dc + dh * so * (1 - tc^2)
+        torch.mul(dh, tc, out=d_o)
+        dso = so * (1.0 - so)
+        d_o.mul_(dso)
+        dct = torch.mul(tc, tc).neg_().add_(1.0).mul_(so).mul_(dh).add_(dc)
+        torch.mul(dct, tg, out=d_i).mul_(si * (1.0 - si))
+        torch.mul(dct, si, out=d_g).mul_(torch.mul(tg, tg).neg_().add_(1.0))
+        if first:
+            d_f.zero_()
+        else:
+            torch.mul(dct, c, out=d_f).mul_(sf * (1.0 - sf))
+        pm, width, k = ctx.split
+        need = ctx.needs_input_grad
+        grad_w = grad_b = None
+        if need[4] or need[5]:
+            grad_wb = torch.mm(dgates.t(), buf)
+            grad_b = grad_wb[:, k].contiguous()
+            if k == w.shape[1]:
+                grad_w = grad_wb[:, :k].contiguous()
+            else:
+                grad_w = w.new_zeros(w.shape)
+                grad_w[:, :k] = grad_wb[:, :k]
+        d_buf = torch.mm(dgates, w[:, :k])
+        return (d_buf[:, :pm] if need[0] else None,
+                d_buf[:, pm:width] if need[1] else None,
+                d_buf[:, width:k] if need[2] and not first else None,
+                dct.mul_(sf) if need[3] and not first else None,
+                grad_w if need[4] else None,
+                grad_b if need[5] else None,
+                None)
 
 
 def _linears(seq: nn.Sequential) -> list[Tensor]:
     return [p for layer in seq if isinstance(layer, nn.Linear) for p in (layer.weight, layer.bias)]
+
+
+FUSE_MIN_ROWS = 128
+"""Fewer rows than this run as plain ops (the fused nodes' fixed costs do not pay off there)."""
+
+
+def _fuse(x: Tensor, *params: Tensor) -> bool:
+    """Whether to use a fused node: a 2-D input of at least :data:`FUSE_MIN_ROWS` rows, autograd recording, no
+    ``torch.func`` transform or compile."""
+    return (x.dim() == 2 and x.shape[0] >= FUSE_MIN_ROWS and torch.is_grad_enabled()
+            and not torch.compiler.is_compiling()
+            and not torch._C._are_functorch_transforms_active()
+            and (x.requires_grad or any(p.requires_grad for p in params)))
 
 
 def run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:
@@ -151,11 +276,10 @@ def run_mlp(seq: nn.Sequential, x: Tensor) -> Tensor:
     When autograd records (and no ``torch.func`` transform is active) a
     2-D input goes through :class:`_FusedMLP`, one node for the whole MLP.
     """
-    if x.dim() == 2 and torch.is_grad_enabled() and not torch._C._are_functorch_transforms_active():
-        params = _linears(seq)
-        if x.requires_grad or any(p.requires_grad for p in params):
-            out: Tensor = _FusedMLP.apply(x, *params)
-            return out
+    params = _linears(seq)
+    if _fuse(x, *params):
+        out: Tensor = _FusedMLP.apply(x, *params)
+        return out
     for layer in seq:
         if isinstance(layer, nn.Linear):
             x = F.linear(x, layer.weight, layer.bias)
@@ -188,12 +312,21 @@ class TypeNet(nn.Module):
         """Outgoing messages [n, P * M] (port p's message in columns p*M:(p+1)*M)."""
         return torch.tanh(F.linear(x, self.msg.weight, self.msg.bias))
 
-    def step(self, x: Tensor, incoming: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """One LSTM-style update: (internal state + MLP(h), h, c)."""
-        gates = F.linear(torch.cat([incoming, x, h], dim=-1), self.cell.weight, self.cell.bias)
-        i, f, g, o = gates.chunk(4, dim=-1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
+    def step(self, x: Tensor, incoming: Tensor, h: Tensor, c: Tensor,
+             first: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+        """One LSTM-style update: (internal state + MLP(h), h, c).
+
+        ``first`` promises that ``h`` and ``c`` are zero (the first
+        propagation step), which lets the fused node skip their terms.
+        """
+        w, b = self.cell.weight, self.cell.bias
+        if _fuse(x, incoming, h, c, w, b):
+            h, c = _FusedCell.apply(incoming, x, h, c, w, b, first)
+        else:
+            gates = F.linear(torch.cat([incoming, x, h], dim=-1), w, b)
+            i, f, g, o = gates.chunk(4, dim=-1)
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
         return x + run_mlp(self.update, h), h, c
 
 
@@ -237,14 +370,38 @@ class ModularGNN(nn.Module):
         h = {t: ref.new_zeros(graph.num_modules[t], cfg.lstm_hidden) for t in present}
         c = dict(h)
         zero_slot = ref.new_zeros(1, cfg.message)
-        for _ in range(cfg.n_int):
+        for k in range(cfg.n_int):
             msgs = [self.net(t).messages(x[t]).reshape(-1, cfg.message) for t in present]
             slots = torch.cat(msgs + [zero_slot])
             for t in present:
                 incoming = slots.index_select(0, graph.incoming_src[t])
                 incoming = incoming.reshape(graph.num_modules[t], graph.num_ports[t] * cfg.message)
-                x[t], h[t], c[t] = self.net(t).step(x[t], incoming, h[t], c[t])
+                x[t], h[t], c[t] = self.net(t).step(x[t], incoming, h[t], c[t], first=k == 0)
         return self._outputs(graph, x, ref)
+
+    def forward_tensors(self, incoming_src: Mapping[str, Tensor], inputs: Mapping[str, Tensor]) -> Outputs:
+        """:meth:`forward` taking the batch's ``incoming_src`` only, row counts read from the inputs' shapes."""
+        cfg = self.config
+        present = [t for t in self.catalog.names if t in inputs and inputs[t].shape[0] > 0]
+        ref = inputs[present[0]]
+        x = {t: run_mlp(self.net(t).inp, inputs[t]) for t in present}
+        h = {t: ref.new_zeros(x[t].shape[0], cfg.lstm_hidden) for t in present}
+        c = dict(h)
+        zero_slot = ref.new_zeros(1, cfg.message)
+        for k in range(cfg.n_int):
+            msgs = [self.net(t).messages(x[t]).reshape(-1, cfg.message) for t in present]
+            slots = torch.cat(msgs + [zero_slot])
+            for t in present:
+                incoming = slots.index_select(0, incoming_src[t])
+                incoming = incoming.reshape(x[t].shape[0], self.net(t).num_ports * cfg.message)
+                x[t], h[t], c[t] = self.net(t).step(x[t], incoming, h[t], c[t], first=k == 0)
+        out: Outputs = {}
+        for t in present:
+            net = self.net(t)
+            if net.out is not None:
+                mean, raw = run_mlp(net.out, x[t]).chunk(2, dim=-1)
+                out[t] = (mean, soft_clamp(raw, cfg.logvar_min, cfg.logvar_max))
+        return out
 
     def _outputs(self, graph: GraphBatch, x: Mapping[str, Tensor], ref: Tensor) -> Outputs:
         out: Outputs = {}

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import random
+from collections.abc import Mapping
 
 import pytest
 import torch
 
+import policy.gnn as gnn_module
 from modules_hw.catalog import DEFAULT_CATALOG as CAT
 from modules_hw.design import TRAINING_DESIGNS, Design, ModuleNode, all_designs
-from policy.gnn import CHUNK_ROWS, GNNConfig, ModularGNN, loop_forward, mlp, run_mlp
+from policy.gnn import CHUNK_ROWS, FUSE_MIN_ROWS, GNNConfig, ModularGNN, loop_forward, mlp, run_mlp
 from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_out_dims
 
@@ -166,7 +168,9 @@ def _plain_mlp(seq: torch.nn.Sequential, x: torch.Tensor) -> torch.Tensor:
 
 @pytest.mark.parametrize("rows", [7, CHUNK_ROWS, 2 * CHUNK_ROWS + 3])
 @pytest.mark.parametrize("input_grad", [False, True])
-def test_fused_mlp_gives_the_plain_layers_values_and_gradients(rows: int, input_grad: bool) -> None:
+def test_fused_mlp_gives_the_plain_layers_values_and_gradients(rows: int, input_grad: bool,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(gnn_module, "FUSE_MIN_ROWS", 1)
     torch.manual_seed(0)
     seq = mlp(5, 4, 24, 2)
     x = torch.randn(rows, 5, requires_grad=input_grad)
@@ -197,3 +201,108 @@ def test_fused_mlp_steps_aside_under_torch_func() -> None:
     xs = x[:4].clone().requires_grad_(True)
     rows = [torch.autograd.grad(run_mlp(seq, xs)[:, j].sum(), xs)[0] for j in range(2)]
     torch.testing.assert_close(torch.stack(rows, dim=1), rev[:4], rtol=1e-5, atol=1e-6)
+
+
+def _plain_step(net: torch.nn.Module, x: torch.Tensor, incoming: torch.Tensor, h: torch.Tensor,
+                c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    gates = net.cell(torch.cat([incoming, x, h], dim=-1))  # type: ignore[operator]
+    i, f, g, o = gates.chunk(4, dim=-1)
+    c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    h = torch.sigmoid(o) * torch.tanh(c)
+    return x + _plain_mlp(net.update, h), h, c  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("first", [False, True])
+@pytest.mark.parametrize("type_name", ["body", "leg"])
+def test_fused_cell_gives_the_plain_ops_values_and_gradients(first: bool, type_name: str) -> None:
+    gnn = _model()
+    net = gnn.net(type_name)
+    cfg, rows = SMALL, CHUNK_ROWS + 9
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(rows, cfg.internal, generator=gen, requires_grad=True)
+    incoming = torch.randn(rows, net.num_ports * cfg.message, generator=gen, requires_grad=True)
+    if first:
+        h, c = torch.zeros(rows, cfg.lstm_hidden), torch.zeros(rows, cfg.lstm_hidden)
+    else:
+        h = torch.randn(rows, cfg.lstm_hidden, generator=gen, requires_grad=True)
+        c = torch.randn(rows, cfg.lstm_hidden, generator=gen, requires_grad=True)
+    weights = [torch.randn(rows, n, generator=gen) for n in (cfg.internal, cfg.lstm_hidden, cfg.lstm_hidden)]
+    leaves = [x, incoming] + ([] if first else [h, c]) + list(net.parameters())
+    results = []
+    for fused in (True, False):
+        outs = net.step(x, incoming, h, c, first=first) if fused else _plain_step(net, x, incoming, h, c)
+        if fused:
+            assert "FusedCell" in type(outs[1].grad_fn).__name__
+        loss = sum((((o * wt) ** 2).sum() for o, wt in zip(outs, weights, strict=True)), torch.zeros(()))
+        results.append((outs, torch.autograd.grad(loss, leaves, allow_unused=True)))
+    for a, b in zip(results[0][0], results[1][0], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    for a, b in zip(results[0][1], results[1][1], strict=True):
+        if b is None:
+            assert a is None or not a.any()
+        else:  # sums over 4,000 rows in another order: compare with the gradient's scale
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+
+
+def _group_inputs(batch: GraphBatch, dims: dict[str, int], seed: int = 1) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    return [torch.randn(c, batch.flat_dim(g, dims), generator=gen) for g, (_, c) in enumerate(batch.groups)]
+
+
+def _node_names(t: torch.Tensor) -> set[str]:
+    seen, todo, names = set(), [t.grad_fn], set()
+    while todo:
+        node = todo.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        names.add(type(node).__name__)
+        todo += [n for n, _ in node.next_functions]
+    return names
+
+
+def test_fused_training_gradients_match_plain_ops(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Over a whole mixed batch the fused nodes' gradients equal those of the plain ops (torch.func.grad uses them)."""
+    from torch.func import functional_call, grad
+
+    monkeypatch.setattr(gnn_module, "FUSE_MIN_ROWS", 1)
+    gnn = _model()
+    batch = GraphBatch.from_designs([Design.from_name(n) for n in ("llllll", "wnwwnw", "lnwwnl")], [5, 3, 4])
+    ind = model_in_dims(CAT)
+    inputs = batch.pack(_group_inputs(batch, ind), ind)
+
+    def loss(params: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        out = functional_call(gnn, dict(params), (batch, inputs))
+        return sum(((o[0] ** 2).sum() + o[1].exp().sum() for o in out.values()), torch.zeros(()))
+
+    params = dict(gnn.named_parameters())
+    value = loss(params)
+    fused = torch.autograd.grad(value, list(params.values()))
+    assert {"_FusedMLPBackward", "_FusedCellBackward"} <= _node_names(value)
+    plain = grad(loss)(params)
+    for (name, _), a in zip(params.items(), fused, strict=True):
+        torch.testing.assert_close(a, plain[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_forward_tensors_matches_forward() -> None:
+    gnn = _model()
+    batch = GraphBatch.from_designs([Design.from_name(n) for n in ("llllll", "lwllwl")], [3, 2])
+    ind = model_in_dims(CAT)
+    inputs = batch.pack(_group_inputs(batch, ind), ind)
+    a, b = gnn(batch, inputs), gnn.forward_tensors(batch.incoming_src, inputs)
+    for t in b:
+        torch.testing.assert_close(a[t], b[t])
+
+
+def test_small_inputs_skip_the_fused_nodes() -> None:
+    """Below FUSE_MIN_ROWS rows (the per-module loop at small batch) the step records plain ops."""
+    net = _model().net("leg")
+    rows = FUSE_MIN_ROWS - 1
+    x = torch.randn(rows, SMALL.internal, requires_grad=True)
+    incoming, h = torch.randn(rows, SMALL.message), torch.zeros(rows, SMALL.lstm_hidden)
+    out, h_new, _ = net.step(x, incoming, h, h, first=True)
+    assert not any("Fused" in n for n in _node_names(out) | _node_names(h_new))
+    big = torch.randn(FUSE_MIN_ROWS, SMALL.internal, requires_grad=True)
+    out, h_new, _ = net.step(big, incoming[:1].expand(FUSE_MIN_ROWS, -1), h[:1].expand(FUSE_MIN_ROWS, -1),
+                             h[:1].expand(FUSE_MIN_ROWS, -1), first=True)
+    assert {"_FusedMLPBackward", "_FusedCellBackward"} <= _node_names(out)
