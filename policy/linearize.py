@@ -265,35 +265,88 @@ def _mlp_jvp_t(lins: list[nn.Linear], masks: list[Tensor]) -> Tensor:
 
 @dataclass
 class _Cell:
-    """What one LSTM-style update needs for its backward pass."""
+    """Local derivatives of one LSTM-style update at every point (``[N, lstm_hidden]`` each)."""
 
-    si: Tensor
+    d_o: Tensor
+    """dh / d(o gate input)"""
+    h_c: Tensor
+    """dh / dc"""
+    d_i: Tensor
+    """dc / d(i gate input)"""
+    d_f: Tensor
+    """dc / d(f gate input)"""
+    d_g: Tensor
+    """dc / d(g gate input)"""
     sf: Tensor
-    tg: Tensor
-    so: Tensor
-    tc: Tensor
-    c_prev: Tensor
+    """dc / dc_prev"""
 
 
 def _cell_vjp(cell: _Cell, weight: Tensor, gh: Tensor | None, gc: Tensor | None) -> tuple[Tensor, Tensor]:
     """Cotangents ``[N, R, .]`` on h and c -> on the cell input ``[incoming, x, h_prev]`` and on c_prev."""
-    r = (gh if gh is not None else gc)
-    assert r is not None
-    so, tc = cell.so[:, None], cell.tc[:, None]
-    g_c = gc if gc is not None else r.new_zeros(())
-    g_o = r.new_zeros(()) if gh is None else gh * tc * so * (1 - so)
-    if gh is not None:
-        g_c = g_c + gh * so * (1 - tc * tc)
-    si, sf, tg = cell.si[:, None], cell.sf[:, None], cell.tg[:, None]
-    g_f = g_c * cell.c_prev[:, None] * sf * (1 - sf)
-    g_i = g_c * tg * si * (1 - si)
-    g_g = g_c * si * (1 - tg * tg)
-    g_o = g_o.expand_as(g_i)
-    g_gates = torch.cat([g_i, g_f, g_g, g_o], -1)
-    return g_gates @ weight, g_c * sf
+    if gh is None:
+        assert gc is not None
+        g_c = gc
+    else:
+        g_c = gh * cell.h_c[:, None]
+        if gc is not None:
+            g_c += gc
+    width = cell.d_i.shape[-1]
+    gates = g_c.new_empty(*g_c.shape[:-1], 4 * width)
+    for i, d in enumerate((cell.d_i, cell.d_f, cell.d_g)):
+        torch.mul(g_c, d[:, None], out=gates[..., i * width : (i + 1) * width])
+    if gh is None:
+        gates[..., 3 * width :].zero_()
+    else:
+        torch.mul(gh, cell.d_o[:, None], out=gates[..., 3 * width :])
+    return gates @ weight, g_c * cell.sf[:, None]
 
 
 Rows = tuple[int, ...]
+
+
+def _put(dst: Tensor, pos: list[int], g: Tensor) -> None:
+    """``dst[:, pos] += g`` (a slice where ``pos`` is a contiguous range)."""
+    if pos == list(range(pos[0], pos[0] + len(pos))):
+        dst[:, pos[0] : pos[0] + len(pos)] += g
+    else:
+        dst.index_add_(1, torch.tensor(pos, device=g.device), g.to(dst.dtype))
+
+
+class _Acc:
+    """Cotangents on one quantity of every module: the output rows that reach it and ``[N, R, width]``."""
+
+    def __init__(self) -> None:
+        self.items: dict[int, tuple[Rows, Tensor]] = {}
+        self._owned: set[int] = set()
+
+    def add(self, key: int, rows: Rows, g: Tensor) -> None:
+        if key not in self.items:
+            self.items[key] = (rows, g)
+            return
+        rows0, g0 = self.items[key]
+        if rows == rows0:
+            if key in self._owned:
+                g0 += g
+            else:
+                self.items[key] = (rows, g0 + g)
+                self._owned.add(key)
+            return
+        union = tuple(sorted(set(rows0) | set(rows)))
+        if union == rows0:
+            if key not in self._owned:
+                g0 = g0.clone()
+                self._owned.add(key)
+            _put(g0, [rows0.index(r) for r in rows], g)
+            self.items[key] = (rows0, g0)
+            return
+        out = g.new_zeros(g.shape[0], len(union), g.shape[-1])
+        for rr, gg in ((rows0, g0), (rows, g)):
+            _put(out, [union.index(r) for r in rr], gg)
+        self.items[key] = (union, out)
+        self._owned.add(key)
+
+    def get(self, key: int) -> tuple[Rows, Tensor] | None:
+        return self.items.get(key)
 
 
 def _aligned(a: tuple[Rows, Tensor] | None, b: tuple[Rows, Tensor] | None
@@ -304,32 +357,13 @@ def _aligned(a: tuple[Rows, Tensor] | None, b: tuple[Rows, Tensor] | None
         return rows, None if a is None else a[1], None if b is None else b[1]
     if a[0] == b[0]:
         return a[0], a[1], b[1]
-    store: dict[int, tuple[Rows, Tensor]] = {0: a}
-    _add(store, 0, b[0], torch.zeros_like(b[1]))
-    union = store[0][0]
+    union = tuple(sorted(set(a[0]) | set(b[0])))
     out = []
     for rows, g in (a, b):
         full = g.new_zeros(g.shape[0], len(union), g.shape[-1])
-        full.index_copy_(1, torch.tensor([union.index(r) for r in rows], device=g.device), g)
+        _put(full, [union.index(r) for r in rows], g)
         out.append(full)
     return union, out[0], out[1]
-
-
-def _add(store: dict[int, tuple[Rows, Tensor]], key: int, rows: Rows, g: Tensor) -> None:
-    """Accumulate cotangent rows ``rows`` (global output rows, sorted) on module ``key``."""
-    if key not in store:
-        store[key] = (rows, g)
-        return
-    rows0, g0 = store[key]
-    if rows0 == rows:
-        store[key] = (rows, g0 + g)
-        return
-    union = tuple(sorted(set(rows0) | set(rows)))
-    pos = {r: i for i, r in enumerate(union)}
-    out = g.new_zeros(g.shape[0], len(union), g.shape[-1])
-    for rr, gg in ((rows0, g0), (rows, g)):
-        out.index_add_(1, torch.tensor([pos[r] for r in rr], device=g.device), gg.to(out.dtype))
-    store[key] = (union, out)
 
 
 class GNNJacobians:
@@ -396,11 +430,11 @@ class GNNJacobians:
         xs = [[r[0] for r in inp_rec]]
         h = [inp.new_zeros(n_pts, cfg.lstm_hidden) for _ in mods]
         c = list(h)
-        msgs, cells, upd_masks = [], [], []
+        msg_slopes, cells, upd_masks = [], [], []
         for _ in range(cfg.n_int):
             x = xs[-1]
             msg = [nets[k].messages(x[k]) for k in mods]
-            msgs.append(msg)
+            msg_slopes.append([1 - m * m for m in msg])
             zero = inp.new_zeros(n_pts, msg_w)
             step_cells, step_masks, x_new, h_new, c_new = [], [], [], [], []
             for k in mods:
@@ -418,7 +452,8 @@ class GNNJacobians:
                 tc = torch.tanh(cn)
                 hn = so * tc
                 up, masks = _mlp_record(_lin_layers(nets[k].update), hn)
-                step_cells.append(_Cell(si, sf, tg, so, tc, c[k]))
+                step_cells.append(_Cell(tc * so * (1 - so), so * (1 - tc * tc), tg * si * (1 - si),
+                                        c[k] * sf * (1 - sf), si * (1 - tg * tg), sf))
                 step_masks.append(masks)
                 x_new.append(x[k] + up)
                 h_new.append(hn)
@@ -427,7 +462,8 @@ class GNNJacobians:
             upd_masks.append(step_masks)
             xs.append(x_new)
             h, c = h_new, c_new
-        means, cot_x = [], {}
+        means: list[Tensor] = []
+        cot_x: dict[int, tuple[Rows, Tensor]] = {}
         for k in mods:
             out_net = nets[k].out
             if self.out_dims[k] == 0 or out_net is None:
@@ -438,37 +474,26 @@ class GNNJacobians:
             rows = tuple(range(self.row_off[k], self.row_off[k + 1]))
             cot_x[k] = (rows, _mlp_vjp(lins, masks, lins[-1].weight[None, : self.out_dims[k]], skip_last=True))
         # reverse through the propagation steps, each cotangent row only where it is non-zero
-        cot_h: dict[int, tuple[Rows, Tensor]] = {}
-        cot_c: dict[int, tuple[Rows, Tensor]] = {}
+        cot_h, cot_c = _Acc(), _Acc()
         for s in reversed(range(cfg.n_int)):
-            below: dict[int, tuple[Rows, Tensor]] = {}
+            below = _Acc()
             for k, (rows, g) in cot_x.items():
-                _add(below, k, rows, g)  # the residual x_s = x_{s-1} + update(h_s)
-                _add(cot_h, k, rows, _mlp_vjp(_lin_layers(nets[k].update), upd_masks[s][k], g))
-            h_below: dict[int, tuple[Rows, Tensor]] = {}
-            c_below: dict[int, tuple[Rows, Tensor]] = {}
-            to_msg: dict[int, list[tuple[int, Rows, Tensor]]] = {}
-            for k in sorted(set(cot_h) | set(cot_c)):
+                below.add(k, rows, g)  # the residual x_s = x_{s-1} + update(h_s)
+                cot_h.add(k, rows, _mlp_vjp(_lin_layers(nets[k].update), upd_masks[s][k], g))
+            h_below, c_below = _Acc(), _Acc()
+            for k in sorted(set(cot_h.items) | set(cot_c.items)):
                 rows, gh, gc = _aligned(cot_h.get(k), cot_c.get(k))
                 gz, gc_prev = _cell_vjp(cells[s][k], nets[k].cell.weight, gh, gc)
                 ports = nets[k].num_ports
-                _add(below, k, rows, gz[..., ports * msg_w : ports * msg_w + cfg.internal])
+                below.add(k, rows, gz[..., ports * msg_w : ports * msg_w + cfg.internal])
                 if s > 0:
-                    _add(h_below, k, rows, gz[..., ports * msg_w + cfg.internal :])
-                    _add(c_below, k, rows, gc_prev)
-                for p, (j, q) in self.neighbours[k].items():
-                    to_msg.setdefault(j, []).append((q, rows, gz[..., p * msg_w : (p + 1) * msg_w]))
-            for j, pieces in to_msg.items():
-                union = tuple(sorted({r for _, rr, _ in pieces for r in rr}))
-                pos = {r: i for i, r in enumerate(union)}
-                gm = inp.new_zeros(n_pts, len(union), nets[j].num_ports * msg_w)
-                for q, rr, gg in pieces:
-                    idx = torch.tensor([pos[r] for r in rr], device=inp.device)
-                    gm[..., q * msg_w : (q + 1) * msg_w].index_add_(1, idx, gg.to(gm.dtype))
-                m = msgs[s][j]
-                gm = gm * (1 - m * m)[:, None, :]
-                _add(below, j, union, gm @ nets[j].msg.weight)
-            cot_x, cot_h, cot_c = below, h_below, c_below
+                    h_below.add(k, rows, gz[..., ports * msg_w + cfg.internal :])
+                    c_below.add(k, rows, gc_prev)
+                for p, (j, q) in self.neighbours[k].items():  # what port p heard is j's message q
+                    cols = slice(q * msg_w, (q + 1) * msg_w)
+                    g_msg = gz[..., p * msg_w : (p + 1) * msg_w] * msg_slopes[s][j][:, None, cols]
+                    below.add(j, rows, g_msg @ nets[j].msg.weight[cols])
+            cot_x, cot_h, cot_c = below.items, h_below, c_below
         jac = inp.new_zeros(n_pts, self.row_off[-1], self.i_off[-1])
         for k, (rows, g) in cot_x.items():
             jt = _mlp_jvp_t(_lin_layers(nets[k].inp), inp_rec[k][1])  # [N, in_k, internal]
