@@ -484,7 +484,7 @@ def _put(a: np.ndarray) -> np.ndarray:
     (the CPU handles each in microcode). Zeroing them changes a mean by less
     than 1e-36.
     """
-    w = np.array(a, dtype=np.float32)  # a copy
+    w = np.array(a, dtype=np.float32, order="C")  # a copy, row-major (a transposed one would take a slower BLAS path)
     w[np.abs(w) < _TINY] = 0.0
     return w
 

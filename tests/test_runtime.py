@@ -163,3 +163,12 @@ def test_subnormal_weights_are_flushed_without_changing_the_means() -> None:
     weights = [a for op in runner._plan._ops if isinstance(op, partial) and op.func is np.matmul  # type: ignore[union-attr]
                for a in op.args[1:2]]
     assert weights and not any(((w != 0) & (np.abs(w) < tiny)).any() for w in weights)
+
+
+def test_compiled_plan_weights_are_row_major() -> None:
+    """Every matmul weight is row-major: a column-major one (a transposed torch weight) takes a slower BLAS path."""
+    net = ModularGNN(CAT, policy_in_dims(CAT), policy_out_dims(CAT), TINY).eval()
+    plan = CompiledPlan(net, GraphBatch.repeat(Design.from_name("lwllwl"), 1))
+    weights = [op.args[1] for op in plan._ops if isinstance(op, partial) and op.func is np.matmul]
+    assert len(weights) > 20
+    assert all(w.strides[1] == w.itemsize and w.strides[0] >= w.shape[1] * w.itemsize for w in weights)
