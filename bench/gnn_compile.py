@@ -18,7 +18,7 @@ Prints per batch the median step times, the matmul FLOP/s share of the
 reference rate, each step's speedup over ``base-loop``, and the load
 average. Gradients are checked against ``base`` first.
 
-Usage: .venv/bin/python bench/gnn_compile.py [--base REV] [--batch 500 32] [--repeats N] [--compile]
+Usage: .venv/bin/python bench/gnn_compile.py [--base REV] [--batch 500 32] [--repeats N] [--compile] [--mallopt]
 Last line: ``new_share_b500: value``.
 """
 
@@ -79,6 +79,17 @@ def base_module(rev: str) -> ModuleType:
     return mod
 
 
+def keep_freed_memory() -> None:
+    """glibc: keep freed blocks in the heap (mmap threshold 32 MiB, no trimming) so big buffers are not re-faulted."""
+    import ctypes
+
+    libc = ctypes.CDLL("libc.so.6")
+    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
+    ok = [libc.mallopt(m_mmap_threshold, 32 << 20), libc.mallopt(m_trim_threshold, 1 << 30),
+          libc.mallopt(m_top_pad, 64 << 20)]
+    print(f"mallopt: {ok} (1 = accepted)")
+
+
 def tensor_loss(gnn: ModularGNN, src: Mapping[str, Tensor], inputs: Mapping[str, Tensor],
                 targets: Mapping[str, Tensor]) -> Tensor:
     """Forward (:meth:`ModularGNN.forward_tensors`, shapes from the tensors) plus the NLL: what gets compiled."""
@@ -100,7 +111,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats at batch 500 (4x that at smaller batches)")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile of the step")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--mallopt", action="store_true", help="keep freed memory in the heap (see keep_freed_memory)")
     args = ap.parse_args()
+    if args.mallopt:
+        keep_freed_memory()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     gnn = ModularGNN(CAT, model_in_dims(CAT), model_out_dims(CAT), GNNConfig())

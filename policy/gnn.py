@@ -84,7 +84,7 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
 
 
 CHUNK_ROWS = 4096
-"""Rows per block in :class:`_FusedMLP` (a block's hidden activations stay in a core's L2 cache)."""
+"""Rows per block in :class:`_FusedMLP` (larger blocks measured faster on this 2-core host than 512, 1024 or 2048)."""
 
 _ALIGN = 16
 """Float32 entries per 64-byte cache line: the padded row width of the fused nodes' buffers."""
