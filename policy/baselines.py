@@ -32,6 +32,7 @@ from policy.evaluate import EvalSettings, default_workers, evaluate_designs
 from policy.goals import DEFAULT_LIMITS
 from policy.mbrl_config import MBRLConfig, config_to_dict, load_config
 from policy.rundir import atomic_write_text
+from policy.torch_setup import configure_torch
 from policy.train_model import build_core
 from policy.trajdata import load_trajdata
 
@@ -83,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--designs", default=None, help="override the evaluated designs (e.g. a transfer subset)")
     args = p.parse_args(argv)
     cfg = load_config(args.config)
-    torch.set_num_threads(max(1, cfg.threads))
+    configure_torch(cfg.threads)
     summary = {}
     for arch in args.arch or sorted(BASELINES):
         ckpt = train_baseline(cfg, args.run, arch, args.iteration)

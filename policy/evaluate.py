@@ -179,9 +179,10 @@ def runner_controller(runner: Any) -> Controller:
 
 
 def _evaluate_one(name: str, factory: ControllerFactory, settings: EvalSettings) -> DesignResult:
-    import torch
 
-    torch.set_num_threads(1)
+    from policy.torch_setup import configure_torch
+
+    configure_torch(1)
     design = Design.from_name(name)
     return evaluate_design(design, factory(design), settings)
 

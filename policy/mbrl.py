@@ -47,6 +47,7 @@ from policy.mbrl_config import MBRLConfig, TrainConfigError, TrajOptConfig, conf
 from policy.mbrl_model import fit_model
 from policy.policy_net import build_policy
 from policy.rundir import RunDir, atomic_write_text
+from policy.torch_setup import configure_torch
 from policy.trajdata import TrajData, load_trajdata, save_trajdata
 
 __all__ = ["Loop", "run_from_config", "finalise", "CheckpointPolicy"]
@@ -202,8 +203,7 @@ class _TrajTask:
 def _trajopt_design(task: _TrajTask) -> dict[str, Any]:
     from policy.mpc import policy_seeder, run_mpc
 
-    if task.cfg.workers > 1:
-        torch.set_num_threads(1)
+    configure_torch(1 if task.cfg.workers > 1 else None)
     model, _ = load_checkpoint(task.model, kind="model")
     model.requires_grad_(False)
     design = Design.from_name(task.design)
@@ -276,7 +276,7 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
                                f"same config or start a new run directory")
     atomic_write_text(stored, current)
     shutil.copyfile(config_path, run.path / "config.toml")
-    torch.set_num_threads(max(1, cfg.threads))
+    configure_torch(cfg.threads)
     run.log(f"run {run_dir} with {config_path}: {len(cfg.designs)} designs, {cfg.iterations} iterations")
     summary = Loop(cfg, run, progress=sys.stderr.isatty() or True).execute()
     run.log(f"finished: {json.dumps(summary, default=float)}")

@@ -28,6 +28,7 @@ from modules_hw.catalog import DEFAULT_CATALOG as CAT
 from policy.data import Rollouts, load_rollouts
 from policy.gnn import GNNConfig
 from policy.model import DynamicsModel
+from policy.torch_setup import configure_torch
 from policy.train_model import ModelTrainer, TrainConfig, build_core
 
 GNN_SIZE = GNNConfig(internal=48, message=24, lstm_hidden=24, hidden=96, mlp_layers=2)
@@ -155,7 +156,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--ablation", metavar="DESIGN", help="only compare the GNN with and without normalisation")
     a = p.parse_args()
-    torch.set_num_threads(a.threads)
+    configure_torch(a.threads)
     if a.ablation:
         print(table(normalisation_ablation(a.data, a.ablation, 10 * a.small, a.steps)))
         return

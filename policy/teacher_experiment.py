@@ -34,6 +34,7 @@ import torch
 
 from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
+from policy.torch_setup import configure_torch
 
 __all__ = ["run_variant", "main"]
 
@@ -119,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="write the table (.md) and the rows (.json beside it)")
     argv = sys.argv[1:] if argv is None else argv
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
+    configure_torch(1)
     design = Design.from_name(args.design)
     base = _data(args.work, design, args.rollouts, 10, "base")
     rows = []

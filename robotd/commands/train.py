@@ -74,15 +74,14 @@ def _run_mbrl(config: Path, run_dir: Path) -> int:
 
 
 def _run_model(args: argparse.Namespace) -> int:
-    import torch
 
     from modules_hw.design import DesignError, design_set
     from policy.gnn import GNNConfig
+    from policy.torch_setup import configure_torch
     from policy.train_model import ModelRun, TrainConfig, run_model_training
     from robotd.errors import ConfigError
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    configure_torch(args.threads or None)
     try:
         names = design_set(args.designs)
     except DesignError as exc:
