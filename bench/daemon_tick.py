@@ -1,8 +1,7 @@
 """Daemon tick latency, CPU share, highest tick rate and discovery latency.
 
     .venv/bin/python bench/daemon_tick.py [--seconds 10] [--ticks 600] [--plot docs/daemon_tick.png]
-                                          [--realtime-priority N] [--warm-before-tick S]
-                                          [--policy shipped|fresh|DIR]
+                                          [--realtime-priority N] [--policy shipped|fresh|DIR]
 
 The policy is the shipped one (``robotd/assets/policy``, what ``robotd demo``
 and ``robotd run`` load) unless ``--policy fresh`` (an untrained policy of the
@@ -53,8 +52,6 @@ DESIGN = Design.from_name("llllll")
 GOAL = Goal(vx=0.2, wz=0.3, enable=True)
 REALTIME_PRIORITY = 0
 """``DaemonSettings.realtime_priority`` of the benched daemons (``--realtime-priority``)."""
-WARM_BEFORE_TICK = DaemonSettings.warm_before_tick
-"""``DaemonSettings.warm_before_tick`` of the benched daemons (``--warm-before-tick``)."""
 
 
 class PhysicsTimer:
@@ -85,7 +82,7 @@ def _open(backend_name: str, policy: RunnerPolicySource, tmp: Path, tag: str) ->
     endpoint = f"unixsock-stream/{tmp}/{tag}.sock"
     telemetry = Telemetry(TelemetrySettings(save=tmp / f"{tag}.rrd"))
     settings = DaemonSettings(robot="bench", zenoh=ZenohSettings(listen=(endpoint,)),
-                              realtime_priority=REALTIME_PRIORITY, warm_before_tick=WARM_BEFORE_TICK)
+                              realtime_priority=REALTIME_PRIORITY)
     daemon = Daemon(settings, create_backend(backend_name, {}), policy, telemetry)
     daemon.open()
     modules = EmulatedModules(descriptors_for(DESIGN, "bench"), lambda: client_config([endpoint], lease_ms=500))
@@ -308,12 +305,10 @@ def main() -> None:
     p.add_argument("--plot", type=Path, default=None)
     p.add_argument("--realtime-priority", type=int, default=0,
                    help="SCHED_FIFO priority of the control loop (DaemonSettings.realtime_priority; 0: off)")
-    p.add_argument("--warm-before-tick", type=float, default=DaemonSettings.warm_before_tick,
-                   help="seconds before a tick to rerun the last forward (DaemonSettings.warm_before_tick; 0: off)")
     p.add_argument("--policy", default="shipped", help="shipped (default), fresh (paper sizes) or a checkpoint dir")
     args = p.parse_args()
-    global REALTIME_PRIORITY, WARM_BEFORE_TICK
-    REALTIME_PRIORITY, WARM_BEFORE_TICK = args.realtime_priority, args.warm_before_tick
+    global REALTIME_PRIORITY
+    REALTIME_PRIORITY = args.realtime_priority
     if args.policy == "fresh":
         policy = RunnerPolicySource.fresh()
     else:
@@ -350,8 +345,7 @@ def main() -> None:
         plot(args.plot, lat)
         print(f"plot: {args.plot}")
     print(f"load average at the end: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
-          + (f"; control loop at SCHED_FIFO priority {REALTIME_PRIORITY}" if REALTIME_PRIORITY else "")
-          + f"; warm_before_tick {WARM_BEFORE_TICK * 1e3:g} ms")
+          + (f"; control loop at SCHED_FIFO priority {REALTIME_PRIORITY}" if REALTIME_PRIORITY else ""))
     print(f"daemon_tick_p99_ms: {lat['sim']['p99']:.3f}")
 
 

@@ -126,7 +126,6 @@ class Controller:
         self._policy: DesignPolicy | None = None
         self._obs: ObservationBuilder | None = None
         self._prev: Feedback | None = None
-        self._last_inputs: list[np.ndarray] | None = None
         self._goal: Goal | None = None
         self._goal_at = -math.inf
         self._armed = False
@@ -220,7 +219,7 @@ class Controller:
         old = self.design.label() if self.design else None
         self.design, self._transports = design, transports
         self._policy = self._obs = None
-        self._prev = self._last_inputs = None
+        self._prev = None
         if design is None:
             self._emit("design", f"design lost (was {old})", "WARN", design=None)
             if self.state != State.SAFE_STOP:
@@ -243,19 +242,6 @@ class Controller:
             return  # stays latched; reset configures the backend
         if self._configure(design, transports):
             self._set_state(State.READY, f"design {design.label()} ready")
-
-    def warm(self) -> None:
-        """Repeat the last tick's policy forward and discard it: brings the weights back into cache.
-
-        Called by the paced loop just before a tick (``DaemonSettings.warm_before_tick``); sends
-        nothing and changes no state. A policy error here is left for the tick to report.
-        """
-        if self.state != State.ACTIVE or self._policy is None or self._last_inputs is None:
-            return
-        try:
-            self._policy(self._last_inputs)
-        except RobotdError:
-            pass
 
     def _warm(self, policy: DesignPolicy, design: Design) -> DesignPolicy:
         """One forward on zero inputs, so the first ACTIVE tick is not a cold start.
@@ -372,7 +358,6 @@ class Controller:
             return JointCommand.zeros(self._num_joints), np.zeros(3)
         velocity = np.array([goal.vx, goal.vy, goal.wz])
         inputs = self._obs.build(previous, goal_to_displacement(velocity, self.policy_source.limits))
-        self._last_inputs = inputs
         try:
             outputs = self._policy(inputs)
         except RobotdError as exc:

@@ -71,15 +71,10 @@ class DaemonSettings:
     realtime_priority: int = 0
     """SCHED_FIFO priority (1-99) of the loop thread while ``run`` ticks, so other processes cannot
     preempt a tick (Linux; needs root or CAP_SYS_NICE, else a warning; 0: leave the scheduler as is)."""
-    warm_before_tick: float = 0.002
-    """Seconds before each paced tick at which ``run`` repeats the last policy forward, discarding it, so
-    the tick finds the weights in cache (other processes evict them in the 83 ms between ticks; 0: off)."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.realtime_priority <= 99:
             raise ValueError("realtime_priority must lie in 0-99 (0: off)")
-        if not 0 <= self.warm_before_tick < 0.05:
-            raise ValueError("warm_before_tick must lie in [0, 0.05) seconds (0: off)")
 
 
 @dataclass(frozen=True)
@@ -280,10 +275,6 @@ class Daemon:
                 if time.monotonic() > deadline + period:
                     deadline = time.monotonic()  # far behind: skip rather than rush, and count it
                     self.controller.timing.misses += 1
-                warm = self.settings.warm_before_tick
-                if warm > 0:
-                    self.service(deadline - warm)
-                    self.controller.warm()
                 self.service(deadline)
         except BaseException as exc:
             # A bug or an interrupt: zero the actuators before the error goes on.

@@ -328,18 +328,3 @@ def test_non_finite_feedback_latches_safe_stop(field: str) -> None:
     rec = ctl.tick()
     assert ctl.state == State.SAFE_STOP and rec.command is None
     assert any("non-finite feedback" in e.message for e in ctl.drain_events())
-
-
-def test_warm_repeats_the_last_forward_and_sends_nothing() -> None:
-    ctl, backend, policy, _ = make()
-    ctl.warm()  # READY: nothing to repeat
-    assert len(policy.inputs) == 1 and not any(x.any() for x in policy.inputs[0])  # only the build-time warm-up
-    activate(ctl)
-    calls, writes, state = len(policy.inputs), backend.writes, ctl.state
-    ctl.warm()
-    assert len(policy.inputs) == calls + 1 and backend.writes == writes and ctl.state == state
-    for a, b in zip(policy.inputs[-1], policy.inputs[-2], strict=True):
-        np.testing.assert_array_equal(a, b)  # the same inputs as the last tick's
-    ctl.estop("test")
-    ctl.warm()
-    assert len(policy.inputs) == calls + 1  # not ACTIVE: no forward
