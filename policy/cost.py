@@ -282,8 +282,10 @@ class PlanConfig:
     """Solver settings (iterations: 12 on a first solve, 9 on later ones)."""
     cost: CostConfig = field(default_factory=CostConfig)
     """Cost weights and targets."""
-    linearize: Mode = "rev"
-    """How the model is differentiated (``rev``, ``fwd`` or ``fd``; see :mod:`policy.linearize`)."""
+    linearize: Mode = "gnn"
+    """How the model is differentiated: ``gnn`` (exact, block-structured: each output row only through the
+    networks it depends on; ``rev`` for dynamics that are not a GNN model), ``rev``, ``loop``, ``fwd`` or
+    ``fd``; see :mod:`policy.linearize`."""
     chunk: int | None = 8
     """Basis directions per batched Jacobian call (bounds memory); None: all at once."""
     low_precision: bool = False
