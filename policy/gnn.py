@@ -363,26 +363,27 @@ class ModularGNN(nn.Module):
 
     def forward(self, graph: GraphBatch, inputs: Mapping[str, Tensor]) -> Outputs:
         """Per-type inputs [n_t, in_dim] -> per-type (mean, log-variance) [n_t, out_dim]."""
-        cfg = self.config
         present = [t for t in self.catalog.names if graph.num_modules[t] > 0]
-        ref = inputs[present[0]]
-        x = {t: run_mlp(self.net(t).inp, inputs[t]) for t in present}
-        h = {t: ref.new_zeros(graph.num_modules[t], cfg.lstm_hidden) for t in present}
-        c = dict(h)
-        zero_slot = ref.new_zeros(1, cfg.message)
-        for k in range(cfg.n_int):
-            msgs = [self.net(t).messages(x[t]).reshape(-1, cfg.message) for t in present]
-            slots = torch.cat(msgs + [zero_slot])
-            for t in present:
-                incoming = slots.index_select(0, graph.incoming_src[t])
-                incoming = incoming.reshape(graph.num_modules[t], graph.num_ports[t] * cfg.message)
-                x[t], h[t], c[t] = self.net(t).step(x[t], incoming, h[t], c[t], first=k == 0)
-        return self._outputs(graph, x, ref)
+        x = self._propagate(graph.incoming_src, inputs, present)
+        return self._outputs(graph, x, inputs[present[0]])
 
     def forward_tensors(self, incoming_src: Mapping[str, Tensor], inputs: Mapping[str, Tensor]) -> Outputs:
         """:meth:`forward` taking the batch's ``incoming_src`` only, row counts read from the inputs' shapes."""
         cfg = self.config
         present = [t for t in self.catalog.names if t in inputs and inputs[t].shape[0] > 0]
+        x = self._propagate(incoming_src, inputs, present)
+        out: Outputs = {}
+        for t in present:
+            net = self.net(t)
+            if net.out is not None:
+                mean, raw = run_mlp(net.out, x[t]).chunk(2, dim=-1)
+                out[t] = (mean, soft_clamp(raw, cfg.logvar_min, cfg.logvar_max))
+        return out
+
+    def _propagate(self, incoming_src: Mapping[str, Tensor], inputs: Mapping[str, Tensor],
+                   present: list[str]) -> dict[str, Tensor]:
+        """Input functions, then ``n_int`` rounds of messages and updates; the types' internal states."""
+        cfg = self.config
         ref = inputs[present[0]]
         x = {t: run_mlp(self.net(t).inp, inputs[t]) for t in present}
         h = {t: ref.new_zeros(x[t].shape[0], cfg.lstm_hidden) for t in present}
@@ -395,13 +396,7 @@ class ModularGNN(nn.Module):
                 incoming = slots.index_select(0, incoming_src[t])
                 incoming = incoming.reshape(x[t].shape[0], self.net(t).num_ports * cfg.message)
                 x[t], h[t], c[t] = self.net(t).step(x[t], incoming, h[t], c[t], first=k == 0)
-        out: Outputs = {}
-        for t in present:
-            net = self.net(t)
-            if net.out is not None:
-                mean, raw = run_mlp(net.out, x[t]).chunk(2, dim=-1)
-                out[t] = (mean, soft_clamp(raw, cfg.logvar_min, cfg.logvar_max))
-        return out
+        return x
 
     def _outputs(self, graph: GraphBatch, x: Mapping[str, Tensor], ref: Tensor) -> Outputs:
         out: Outputs = {}
