@@ -36,6 +36,7 @@ Design and helpers to split flat states into module states.
 from __future__ import annotations
 
 import json
+import logging
 import multiprocessing
 import os
 import zlib
@@ -50,6 +51,8 @@ from tqdm import tqdm
 from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
 from sim_backend.env import ModularEnv, SimConfig, state_slices
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "FORMAT",
@@ -182,6 +185,13 @@ def collect(
     ``knot_every``: spline knot spacing in control steps, or several cycled over
     the rollout index (module docstring).
 
+    A design whose file in ``out_dir`` was collected with the same settings
+    (the meta: seed, T, start noise, knot spacing, catalog, simulator) keeps
+    its rollouts: only the missing indices are run and appended, so raising
+    ``rollouts_per_joint`` extends the data, and the result equals one
+    collection of the larger count (each rollout's seed depends on its index
+    only). A file with other settings is collected afresh (logged).
+
     ``workers``: processes (default all cores; 1 runs in this process). Workers are
     spawned (not forked, so a caller holding threads, e.g. torch's, is safe); a
     script that calls this with more than one worker needs the usual
@@ -194,15 +204,20 @@ def collect(
     if not knots or min(knots) < 1:
         raise ValueError(f"knot_every must be positive control-step counts, got {knot_every!r}")
     nproc = workers or os.cpu_count() or 1
+    have = {d.to_json(): _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots)) for d in ds}
     tasks = [
         _Task(d.to_json(), d.label(), s, min(s + chunk, n), seed, T, start_noise, knots)
         for d in ds
         for n in [rollouts_per_joint * d.num_joints]
-        for chunk in [max(1, min(CHUNK, n // (4 * nproc)))]
-        for s in range(0, n, chunk)
+        for n0 in [_count(have[d.to_json()])]
+        for chunk in [max(1, min(CHUNK, (n - n0) // (4 * nproc)))]
+        for s in range(n0, n, chunk)
     ]
-    pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints) for d in ds}
-    written: list[Path] = []
+    pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints, have[d.to_json()]) for d in ds}
+    written = [design_file(out, d) for d in ds if pending[d.to_json()].complete]
+    for d in ds:
+        if pending[d.to_json()].complete:
+            pending.pop(d.to_json())
     with tqdm(total=sum(t.stop - t.start for t in tasks), unit="rollout", disable=not show_progress) as bar:
         for task, arrays in _results(tasks, nproc):
             done = pending[task.design_json].add(task.start, arrays)
@@ -232,16 +247,43 @@ def _close_envs() -> None:
     _ENVS.clear()
 
 
-class _Pending:
-    """A design's rollouts as they come back from the workers."""
+def _count(arrays: tuple[np.ndarray, ...] | None) -> int:
+    return 0 if arrays is None else len(arrays[0])
 
-    def __init__(self, design: Design, n: int) -> None:
-        self.design, self.n, self.filled = design, n, 0
+
+def _existing(path: Path, meta: dict[str, Any]) -> tuple[np.ndarray, ...] | None:
+    """The arrays (states, actions, torques, valid) of ``path`` if it was collected with ``meta``'s settings."""
+    if not path.exists():
+        return None
+    try:
+        old = load_rollouts(path)
+    except (RolloutFormatError, OSError, ValueError, KeyError) as exc:
+        log.warning("%s: cannot be read (%s); collecting it afresh", path, exc)
+        return None
+    meta = json.loads(json.dumps(meta))  # as stored: tuples become lists
+    differs = sorted(k for k in meta if old.meta.get(k) != meta[k])
+    if differs:
+        log.warning("%s: collected with other settings (%s); collecting it afresh", path, ", ".join(differs))
+        return None
+    return old.states, old.actions, old.torques, old.valid
+
+
+class _Pending:
+    """A design's rollouts as they come back from the workers (after ``prefix``, those already on disk)."""
+
+    def __init__(self, design: Design, n: int, prefix: tuple[np.ndarray, ...] | None = None) -> None:
+        self.design, self.n = design, n
+        self.prefix = prefix
+        self.filled = len(prefix[0]) if prefix is not None else 0
+        self.complete = self.filled >= n
         self.arrays: list[np.ndarray] = []
 
     def add(self, start: int, arrays: tuple[np.ndarray, ...]) -> bool:
         if not self.arrays:  # allocated on first use: only designs in flight hold memory
             self.arrays = [np.zeros((self.n, *a.shape[1:]), a.dtype) for a in arrays]
+            for dst, src in zip(self.arrays, self.prefix or (), strict=False):
+                dst[: len(src)] = src
+            self.prefix = None
         for dst, src in zip(self.arrays, arrays, strict=True):
             dst[start : start + len(src)] = src
         self.filled += len(arrays[0])

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -142,6 +143,9 @@ def test_shipped_configs_load() -> None:
     assert cpu.trajopt.horizon == 20 and cpu.trajopt.execute == 10
     long = load_config(root / "cpu_long.toml")
     assert long.model.first_steps > cpu.model.first_steps and long.collect == cpu.collect
+    data = load_config(root / "cpu_data.toml")
+    assert data.collect.rollouts_per_joint == 3 * cpu.collect.rollouts_per_joint and data.model == replace(
+        long.model, first_max_seconds=data.model.first_max_seconds)
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -63,6 +64,24 @@ def test_same_seed_same_data_other_seed_other_data(tmp_path: Path) -> None:
     other = load_rollouts(collect(["wnwwnw"], 1, tmp_path / "c", workers=1, seed=2, T=10, show_progress=False)[0])
     np.testing.assert_array_equal(first.states, again.states)
     assert not np.allclose(first.actions, other.actions)
+
+
+def test_raising_the_count_extends_the_data_to_what_one_collection_gives(tmp_path: Path, caplog: Any) -> None:
+    kw: dict[str, Any] = {"workers": 1, "seed": 3, "T": 8, "show_progress": False}
+    collect(["wnwwnw"], 1, tmp_path / "grown", **kw)
+    small = load_rollouts(tmp_path / "grown" / "wnwwnw.npz")
+    collect(["wnwwnw"], 2, tmp_path / "grown", **kw)
+    collect(["wnwwnw"], 2, tmp_path / "direct", **kw)
+    grown, direct = load_rollouts(tmp_path / "grown" / "wnwwnw.npz"), load_rollouts(tmp_path / "direct" / "wnwwnw.npz")
+    assert len(grown) == 2 * len(small) == len(direct)
+    for key in ("states", "actions", "torques", "valid"):
+        np.testing.assert_array_equal(getattr(grown, key), getattr(direct, key))
+    np.testing.assert_array_equal(grown.states[: len(small)], small.states)  # the old rollouts were kept
+    # other settings: collected afresh, with the reason logged
+    with caplog.at_level("WARNING", logger="sim_backend.rollouts"):
+        collect(["wnwwnw"], 2, tmp_path / "grown", **{**kw, "seed": 4})
+    assert "other settings (seed)" in caplog.text
+    assert not np.array_equal(load_rollouts(tmp_path / "grown" / "wnwwnw.npz").actions, direct.actions)
 
 
 def test_a_rollout_that_flips_is_marked_invalid_from_that_step(tmp_path: Path) -> None:
