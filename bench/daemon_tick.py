@@ -52,6 +52,8 @@ DESIGN = Design.from_name("llllll")
 GOAL = Goal(vx=0.2, wz=0.3, enable=True)
 REALTIME_PRIORITY = 0
 """``DaemonSettings.realtime_priority`` of the benched daemons (``--realtime-priority``)."""
+SPIN = 0.0
+"""``DaemonSettings.spin_before_tick`` of the benched daemons (``--spin``)."""
 
 
 class PhysicsTimer:
@@ -82,7 +84,7 @@ def _open(backend_name: str, policy: RunnerPolicySource, tmp: Path, tag: str) ->
     endpoint = f"unixsock-stream/{tmp}/{tag}.sock"
     telemetry = Telemetry(TelemetrySettings(save=tmp / f"{tag}.rrd"))
     settings = DaemonSettings(robot="bench", zenoh=ZenohSettings(listen=(endpoint,)),
-                              realtime_priority=REALTIME_PRIORITY)
+                              realtime_priority=REALTIME_PRIORITY, spin_before_tick=SPIN)
     daemon = Daemon(settings, create_backend(backend_name, {}), policy, telemetry)
     daemon.open()
     modules = EmulatedModules(descriptors_for(DESIGN, "bench"), lambda: client_config([endpoint], lease_ms=500))
@@ -305,10 +307,14 @@ def main() -> None:
     p.add_argument("--plot", type=Path, default=None)
     p.add_argument("--realtime-priority", type=int, default=0,
                    help="SCHED_FIFO priority of the control loop (DaemonSettings.realtime_priority; 0: off)")
+    p.add_argument("--spin", type=float, default=0.0,
+                   help="seconds the loop spins before each tick (DaemonSettings.spin_before_tick; 0: off)")
     p.add_argument("--policy", default="shipped", help="shipped (default), fresh (paper sizes) or a checkpoint dir")
     args = p.parse_args()
     global REALTIME_PRIORITY
     REALTIME_PRIORITY = args.realtime_priority
+    global SPIN
+    SPIN = args.spin
     if args.policy == "fresh":
         policy = RunnerPolicySource.fresh()
     else:

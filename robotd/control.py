@@ -135,7 +135,7 @@ class Controller:
         self._goal_rejections = 0
         self._last_rejection_event = -math.inf
         self._limits = (np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
-        self._split: list[tuple[Any, list[int], np.ndarray]] = []
+        self._out_map = _OutputMap.empty()
         self._num_joints = 0
         self.warmup_s = 0.0
         """How long the policy's warm-up forward for the latest design took [s]."""
@@ -236,7 +236,7 @@ class Controller:
         self._obs = ObservationBuilder(design)
         lower, upper, vmax, effort = layouts.joint_limits(design)
         self._limits = (lower, upper, vmax * self.settings.velocity_scale, effort * self.settings.torque_scale)
-        self._split = _split_groups(design)
+        self._out_map = _OutputMap.for_design(design, vmax, effort)
         self._num_joints = design.num_joints
         if self.state == State.SAFE_STOP:
             return  # stays latched; reset configures the backend
@@ -370,33 +370,55 @@ class Controller:
         return command, velocity
 
     def _to_command(self, outputs: list[np.ndarray], position: np.ndarray) -> JointCommand | None:
-        """Policy outputs -> joint command clamped to vmax / effort; no push past a position limit."""
-        assert self.design is not None
-        if not np.isfinite(np.concatenate(outputs)).all():
+        """Policy outputs -> joint command clamped to vmax / effort; no push past a position limit.
+
+        Per joint the same operations as :func:`policy.layouts.split_policy_output`
+        on its module's output, then the clamps, done for all joints at once.
+        """
+        flat = np.concatenate(outputs)
+        if not np.isfinite(flat).all():
             return None
-        vel, tau = np.empty(self._num_joints), np.empty(self._num_joints)
-        for mtype, members, joints in self._split:  # one call per module type, its modules stacked
-            v, t = layouts.split_policy_output(mtype, np.stack([outputs[i] for i in members]))
-            vel[joints] = v.ravel()
-            tau[joints] = t.ravel()
+        m = self._out_map
         lower, upper, vmax, effort = self._limits
+        vel = np.clip(flat[m.velocity_at], -1.0, 1.0)
+        vel *= m.vmax
         np.clip(vel, -vmax, vmax, out=vel)
         vel[((position >= upper) & (vel > 0)) | ((position <= lower) & (vel < 0))] = 0.0
+        tau = np.clip(flat[m.torque_at], -1.0, 1.0)
+        tau *= m.effort
         np.clip(tau, -effort, effort, out=tau)
         return JointCommand(vel, tau)
 
 
-def _split_groups(design: Design) -> list[tuple[Any, list[int], np.ndarray]]:
-    """Per module type with joints: the type, its modules' indices (design order) and their joints' indices."""
-    starts = np.cumsum([0] + [design.catalog[m.type].num_joints for m in design.modules])
-    groups: dict[str, tuple[Any, list[int], list[int]]] = {}
-    for i, node in enumerate(design.modules):
-        mtype = design.catalog[node.type]
-        if mtype.num_joints:
-            entry = groups.setdefault(node.type, (mtype, [], []))
-            entry[1].append(i)
-            entry[2].extend(range(starts[i], starts[i + 1]))
-    return [(mtype, members, np.array(joints, dtype=int)) for mtype, members, joints in groups.values()]
+class _OutputMap:
+    """Where each joint's velocity and torque lie in the concatenated policy outputs (design order).
+
+    A module's output is [u_1..u_J, tau_1..tau_J] (``policy.layouts``); joints
+    are numbered module by module, so joint ``k`` of a module whose output
+    starts at ``a`` has its velocity at ``a + k`` and its torque at ``a + J + k``.
+    """
+
+    def __init__(self, velocity_at: np.ndarray, torque_at: np.ndarray, vmax: np.ndarray, effort: np.ndarray) -> None:
+        self.velocity_at, self.torque_at = velocity_at, torque_at
+        self.vmax, self.effort = vmax, effort
+        """Per joint: the limits the normalised outputs are scaled by (before the settings' scales)."""
+
+    @classmethod
+    def for_design(cls, design: Design, vmax: np.ndarray, effort: np.ndarray) -> _OutputMap:
+        velocity_at: list[int] = []
+        torque_at: list[int] = []
+        at = 0
+        for node in design.modules:
+            j = design.catalog[node.type].num_joints
+            velocity_at += range(at, at + j)
+            torque_at += range(at + j, at + 2 * j)
+            at += 2 * j
+        return cls(np.array(velocity_at, dtype=np.intp), np.array(torque_at, dtype=np.intp), vmax, effort)
+
+    @classmethod
+    def empty(cls) -> _OutputMap:
+        none = np.zeros(0, dtype=np.intp)
+        return cls(none, none, np.zeros(0), np.zeros(0))
 
 
 def _finite(fb: Feedback) -> bool:

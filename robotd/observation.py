@@ -12,11 +12,12 @@ Goals arrive as body velocities (vx, vy, wz in the yaw-aligned frame);
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from modules_hw.backend import Feedback
 from modules_hw.design import Design
-from policy import layouts
 from policy.goals import GoalLimits, velocity_to_displacement
 
 __all__ = ["goal_to_displacement", "ObservationBuilder"]
@@ -66,12 +67,21 @@ class ObservationBuilder:
             raise ValueError(
                 f"feedback has {feedback.position.shape} joints, design {self.design.label()} has {self.num_joints}"
             )
-        root = None
-        if self._has_root:
-            rpy, gyro = np.asarray(feedback.imu.rpy, float), np.asarray(feedback.imu.gyro, float)
-            root = layouts.root_policy_input(rpy, layouts.gyro_to_yaw_frame(rpy, gyro), goal_displacement)
         joints = np.concatenate((feedback.position, feedback.velocity))
+        root = _root_input(feedback.imu.rpy, feedback.imu.gyro, goal_displacement) if self._has_root else None
         return [joints[index] if index is not None else root.copy() for index in self._index]  # type: ignore[union-attr]
 
     def is_finite(self, inputs: list[np.ndarray]) -> bool:
         return all(bool(np.all(np.isfinite(x))) for x in inputs)
+
+
+def _root_input(rpy: np.ndarray, gyro: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """:func:`policy.layouts.root_policy_input` of one reading, with the rates through
+    :func:`policy.layouts.gyro_to_yaw_frame`, in scalar arithmetic: a dozen NumPy calls on
+    3-vectors cost more than the numbers (equal to float64 rounding, tests)."""
+    roll, pitch = float(rpy[0]), float(rpy[1])
+    wx, wy, wz = float(gyro[0]), float(gyro[1]), float(gyro[2])
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    y1 = cr * wy - sr * wz  # R_x(roll) w
+    z1 = sr * wy + cr * wz
+    return np.array([roll, pitch, cp * wx + sp * z1, y1, -sp * wx + cp * z1, *goal])  # R_y(pitch) (.)

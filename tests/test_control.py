@@ -287,7 +287,8 @@ def test_observation_per_module_in_a_mixed_design() -> None:
         backend.configure(design)
         fb: Feedback = backend.read()
         n = design.num_joints
-        fb = dataclasses.replace(fb, position=rng.normal(size=n), velocity=rng.normal(size=n))
+        imu = dataclasses.replace(fb.imu, rpy=rng.normal(scale=0.5, size=3), gyro=rng.normal(size=3))
+        fb = dataclasses.replace(fb, position=rng.normal(size=n), velocity=rng.normal(size=n), imu=imu)
         goal = rng.normal(size=3)
         inputs = ObservationBuilder(design).build(fb, goal)
         assert len(inputs) == len(design.modules)
@@ -296,7 +297,8 @@ def test_observation_per_module_in_a_mixed_design() -> None:
             mtype = design.catalog[node.type]
             if mtype.floating_base:
                 rates = layouts.gyro_to_yaw_frame(fb.imu.rpy, fb.imu.gyro)
-                np.testing.assert_array_equal(x, layouts.root_policy_input(fb.imu.rpy, rates, goal))
+                np.testing.assert_allclose(x, layouts.root_policy_input(fb.imu.rpy, rates, goal), rtol=0, atol=1e-12)
+                assert np.abs(rates - fb.imu.gyro).max() > 0.01  # the rotation is seen
             else:
                 angles = [start + i for i, j in enumerate(mtype.joints) if not j.continuous]
                 want = np.concatenate([fb.position[angles], fb.velocity[start:start + mtype.num_joints]])
