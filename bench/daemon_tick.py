@@ -11,7 +11,9 @@ paper's sizes, about 2.5x the shipped one's FLOPs) or a checkpoint directory.
    checks, write, telemetry enqueue) for llllll with telemetry on, ticks
    paced by ``Daemon.run`` at the policy's 12 Hz: on the sim backend with
    the PyBullet physics (``ModularEnv.advance``) timed apart and
-   subtracted, and on the fake backend (whole tick).
+   subtracted, and on the fake backend (whole tick). The share of CPU time
+   the hypervisor stole meanwhile (``/proc/stat``) is printed beside it: on
+   a virtual machine, a stolen slice inside a tick lands in the tail.
 2. CPU share at 12 Hz for ``--seconds`` paced by ``Daemon.run`` (process
    CPU time over wall time, the telemetry worker included), physics apart.
 3. Highest sustainable tick rate: ``Daemon.run`` paced at rising rates on
@@ -52,8 +54,6 @@ DESIGN = Design.from_name("llllll")
 GOAL = Goal(vx=0.2, wz=0.3, enable=True)
 REALTIME_PRIORITY = 0
 """``DaemonSettings.realtime_priority`` of the benched daemons (``--realtime-priority``)."""
-SPIN = 0.0
-"""``DaemonSettings.spin_before_tick`` of the benched daemons (``--spin``)."""
 
 
 class PhysicsTimer:
@@ -84,7 +84,7 @@ def _open(backend_name: str, policy: RunnerPolicySource, tmp: Path, tag: str) ->
     endpoint = f"unixsock-stream/{tmp}/{tag}.sock"
     telemetry = Telemetry(TelemetrySettings(save=tmp / f"{tag}.rrd"))
     settings = DaemonSettings(robot="bench", zenoh=ZenohSettings(listen=(endpoint,)),
-                              realtime_priority=REALTIME_PRIORITY, spin_before_tick=SPIN)
+                              realtime_priority=REALTIME_PRIORITY)
     daemon = Daemon(settings, create_backend(backend_name, {}), policy, telemetry)
     daemon.open()
     modules = EmulatedModules(descriptors_for(DESIGN, "bench"), lambda: client_config([endpoint], lease_ms=500))
@@ -111,6 +111,23 @@ def _serve_until(daemon: Daemon, pred: Any, timeout: float) -> float:
             raise RuntimeError(f"timed out; daemon state {daemon.state}")
         daemon.service(time.monotonic() + 0.002)
     return time.monotonic() - start
+
+
+def cpu_times() -> list[int] | None:
+    """The machine's CPU time counters (``/proc/stat``, all cores), None where there are none."""
+    try:
+        with open("/proc/stat") as fh:
+            return [int(v) for v in fh.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def steal_share(before: list[int] | None, after: list[int] | None) -> float | None:
+    """Share of CPU time the hypervisor ran something else on this machine's cores (``steal``)."""
+    if before is None or after is None or len(before) < 8:
+        return None
+    spent = [b - a for a, b in zip(before, after, strict=True)]
+    return spent[7] / max(1, sum(spent))
 
 
 def tick_latency(policy: RunnerPolicySource, tmp: Path, ticks: int) -> dict[str, Any]:
@@ -307,14 +324,10 @@ def main() -> None:
     p.add_argument("--plot", type=Path, default=None)
     p.add_argument("--realtime-priority", type=int, default=0,
                    help="SCHED_FIFO priority of the control loop (DaemonSettings.realtime_priority; 0: off)")
-    p.add_argument("--spin", type=float, default=0.0,
-                   help="seconds the loop spins before each tick (DaemonSettings.spin_before_tick; 0: off)")
     p.add_argument("--policy", default="shipped", help="shipped (default), fresh (paper sizes) or a checkpoint dir")
     args = p.parse_args()
     global REALTIME_PRIORITY
     REALTIME_PRIORITY = args.realtime_priority
-    global SPIN
-    SPIN = args.spin
     if args.policy == "fresh":
         policy = RunnerPolicySource.fresh()
     else:
@@ -323,8 +336,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="robotd-bench-") as tmp_name:
         tmp = Path(tmp_name)
         t_start = time.perf_counter()
+        before = cpu_times()
         lat = tick_latency(policy, tmp, args.ticks)
-        print(f"[{time.perf_counter() - t_start:.0f} s]")
+        steal = steal_share(before, cpu_times())
+        print(f"[{time.perf_counter() - t_start:.0f} s]"
+              + (f" hypervisor steal during the latency runs: {steal:.1%} of the CPU time" if steal is not None else ""))
         for name in ("sim", "fake"):
             r = lat[name]
             print(f"tick {name:4s}: wall p50 {r['p50']:.3f} ms p99 {r['p99']:.3f} ms max {r['max']:.2f} ms | "

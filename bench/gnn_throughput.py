@@ -11,7 +11,11 @@ Figures (same run, same weights, same thread count):
   PolicyRunner.act vs its previous path (the stacked NumpyPlan), the
   per-type FrozenGNN path and the loop under inference_mode, with the
   runner's NumPy calls and matmul FLOPs per forward; the same for the
-  shipped policy checkpoint (hidden 96);
+  shipped policy checkpoint (hidden 96). Three latencies: alternated (one
+  call of each path in turn, so each call finds the caches as the others
+  left them), caches evicted (64 MB read before each call) and warm (blocks
+  of back-to-back calls, the usual definition of inference latency; the
+  inference target is checked on it, the others are printed beside it);
 - at batch 500, the matmul FLOP/s the vectorised step achieves as a
   fraction of this machine's dense matmul rate, measured in the same run.
 
@@ -200,10 +204,25 @@ def inference(net: ModularGNN, repeats: int) -> dict[str, float]:
             fn()
     tr, tp, tf, tl = paired(fns, max(repeats * 200, 400))
     cold_r, cold_p = paired([act, previous], max(repeats * 40, 100), before=_evict)
+    warm_r, warm_l = paired([_calls(act, WARM_CALLS), _calls(loop, WARM_CALLS // 10)], max(repeats * 10, 20))
     plan = runner._plan
     assert plan is not None
     return {"runner": tr, "previous": tp, "frozen": tf, "loop": tl, "cold_runner": cold_r,
-            "cold_previous": cold_p, "ops": plan.num_ops, "flops": plan.matmul_flops}
+            "cold_previous": cold_p, "warm_runner": warm_r / WARM_CALLS, "warm_loop": warm_l / (WARM_CALLS // 10),
+            "ops": plan.num_ops, "flops": plan.matmul_flops}
+
+
+WARM_CALLS = 50
+"""Back-to-back calls per timed block of the warm latency (the loop: a tenth as many)."""
+
+
+def _calls(fn: Callable[[], object], n: int) -> Callable[[], None]:
+    """``fn`` called ``n`` times back to back: the warm latency (weights and code in cache)."""
+    def calls() -> None:
+        for _ in range(n):
+            fn()
+
+    return calls
 
 
 _EVICT = np.ones(16 << 20, dtype=np.float32)
@@ -276,17 +295,22 @@ def main() -> None:
           f"forward = {inf['flops'] / tr / 1e9:.1f} GFLOP/s ({inf['flops'] / tr / rate:.0%} of the dense matmul rate); "
           f"caches evicted before each call: runner {inf['cold_runner'] * 1e3:.3f} ms, previous path "
           f"{inf['cold_previous'] * 1e3:.3f} ms (runner / that {inf['cold_runner'] / inf['cold_previous']:.2f})")
+    warm = inf["warm_runner"]
+    print(f"inference llllll batch 1, warm ({WARM_CALLS} calls back to back, blocks in alternation): runner "
+          f"{warm * 1e3:.3f} ms, loop {inf['warm_loop'] * 1e3:.3f} ms, speedup {inf['warm_loop'] / warm:.1f}x")
     shipped = shipped_policy()
     if shipped is not None:
         sh = inference(shipped, args.repeats)
         print(f"inference llllll batch 1 (shipped policy, hidden {shipped.config.hidden}): runner "
               f"{sh['runner'] * 1e3:.3f} ms, previous runner path {sh['previous'] * 1e3:.3f} ms "
               f"(runner / that {sh['runner'] / sh['previous']:.2f}), loop {sh['loop'] * 1e3:.3f} ms; caches evicted: "
-              f"runner {sh['cold_runner'] * 1e3:.3f} ms, previous {sh['cold_previous'] * 1e3:.3f} ms")
+              f"runner {sh['cold_runner'] * 1e3:.3f} ms, previous {sh['cold_previous'] * 1e3:.3f} ms; "
+              f"warm: runner {sh['warm_runner'] * 1e3:.3f} ms")
     print(f"load average {_load()}")
     print(f"targets: batch 500 {fraction:.0%} of the matmul rate (target >= 70%): {_met(fraction >= 0.7)}; "
           f"batch 32 {speedups[32]:.2f}x the loop (target >= 5x): {_met(speedups[32] >= 5)}; "
-          f"inference {tr * 1e3:.3f} ms (target <= 0.5 ms): {_met(tr <= 0.5e-3)}")
+          f"inference {warm * 1e3:.3f} ms warm (target <= 0.5 ms): {_met(warm <= 0.5e-3)}, "
+          f"{tr * 1e3:.3f} ms alternated with the other paths: {_met(tr <= 0.5e-3)}")
     print(f"speedup_b32: {speedups[32]:.2f}")
 
 

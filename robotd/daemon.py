@@ -71,15 +71,10 @@ class DaemonSettings:
     realtime_priority: int = 0
     """SCHED_FIFO priority (1-99) of the loop thread while ``run`` ticks, so other processes cannot
     preempt a tick (Linux; needs root or CAP_SYS_NICE, else a warning; 0: leave the scheduler as is)."""
-    spin_before_tick: float = 0.0
-    """Seconds before each tick that ``run`` stops sleeping and polls the inbox in a busy loop, so the
-    core is awake and running this thread when the tick is due (costs that share of one core)."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.realtime_priority <= 99:
             raise ValueError("realtime_priority must lie in 0-99 (0: off)")
-        if not 0.0 <= self.spin_before_tick < 1.0:
-            raise ValueError("spin_before_tick must lie in [0, 1) seconds")
 
 
 @dataclass(frozen=True)
@@ -280,7 +275,7 @@ class Daemon:
                 if time.monotonic() > deadline + period:
                     deadline = time.monotonic()  # far behind: skip rather than rush, and count it
                     self.controller.timing.misses += 1
-                self._wait_for(deadline)
+                self.service(deadline)
         except BaseException as exc:
             # A bug or an interrupt: zero the actuators before the error goes on.
             self.controller.estop(f"daemon loop stopped by {type(exc).__name__}")
@@ -290,15 +285,6 @@ class Daemon:
             restore()
             if self.telemetry is not None:
                 self.telemetry.tick_finished()  # no tick due any more: the worker logs freely
-
-    def _wait_for(self, deadline: float) -> None:
-        """Service the inbox until ``deadline``: sleeping in the queue, then spinning the last
-        ``spin_before_tick`` seconds."""
-        spin = self.settings.spin_before_tick
-        self.service(deadline - spin)
-        if spin > 0.0:
-            while time.monotonic() < deadline:
-                self.service()
 
     def _realtime(self) -> Any:
         """Put the calling thread on SCHED_FIFO at ``realtime_priority``; return what restores it."""
