@@ -46,6 +46,8 @@ class SimBackend(Backend):
         self.config = config or SimConfig()
         self.last_command: JointCommand | None = None
         self._env: ModularEnv | None = None
+        self._vmax, self._effort = np.zeros(0), np.zeros(0)
+        """Per joint of the current design (set with the world)."""
         self._active = False
         self._resets = 0
         self._deadline = 0.0
@@ -77,6 +79,7 @@ class SimBackend(Backend):
         env.reset(seed=self.seed + self._resets, options={"pose": pose} if pose else None)
         self._resets += 1
         self._env, self._active = env, False
+        self._vmax, self._effort = self._limits(env)
 
     def activate(self) -> None:
         self.env  # noqa: B018 - raises when not configured
@@ -98,7 +101,7 @@ class SimBackend(Backend):
     def write(self, command: JointCommand) -> JointCommand:
         """Clip to +-vmax / +-effort, apply the velocity, advance one control step; return what was sent."""
         env = self.env
-        vmax, effort = self._limits(env)
+        vmax, effort = self._vmax, self._effort
         velocity = np.asarray(command.velocity, dtype=float)
         torque = np.asarray(command.torque, dtype=float)
         if velocity.shape != vmax.shape or torque.shape != vmax.shape:
