@@ -14,7 +14,12 @@ linearisation (``GradMethods.AUTO_DIFF``), the cost as its ``QuadCost``
 (exact: the paper's cost is quadratic; yaw stays far from +-pi so no
 wrapping is needed) and its own slew-rate penalty with the previous
 control. Both final control sequences are scored with the same cost on
-the same rollout.
+the same rollout. Ours refines every trajectory through all the
+iterations, as mpc.pytorch does (``--converge-tol 0``), and relinearises
+while a step still gains more than 1e-6 of the cost
+(``--relinearize-tol``); the planner's looser defaults stop earlier
+(``--converge-tol 1e-7 --relinearize-tol 1e-4``: about 20 % faster, final
+cost 2e-6 above mpc.pytorch's).
 
     .venv/bin/pip install --no-deps mpc==0.0.6   # the comparison, optional
     .venv/bin/python bench/trajopt.py [--batch 64] [--iterations 12] [--hidden 350]
@@ -189,10 +194,13 @@ def main() -> None:
     ap.add_argument("--skip-mpc", action="store_true")
     ap.add_argument("--linearisation", action="store_true", help="also time the ways to linearise")
     ap.add_argument("--plot", default="", help="write a PNG of cost per iteration and wall times here")
-    ap.add_argument("--relinearize-tol", type=float, default=DDPConfig().relinearize_tol)
-    ap.add_argument("--converge-tol", type=float, default=1e-7,
+    ap.add_argument("--relinearize-tol", type=float, default=1e-6,
+                    help="keep a trajectory's Jacobians once a step gains less than this fraction "
+                         f"(default 1e-6; the planner's default is {DDPConfig().relinearize_tol:g})")
+    ap.add_argument("--converge-tol", type=float, default=0.0,
                     help="stop refining a trajectory below this relative gain (between it and "
-                         "--relinearize-tol: refine on kept Jacobians)")
+                         "--relinearize-tol: refine on kept Jacobians; default 0: refine through "
+                         "every iteration, as mpc.pytorch does)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     design = Design.from_name(args.design)
