@@ -11,7 +11,10 @@ paper's sizes, about 2.5x the shipped one's FLOPs) or a checkpoint directory.
    checks, write, telemetry enqueue) for llllll with telemetry on, ticks
    paced by ``Daemon.run`` at the policy's 12 Hz: on the sim backend with
    the PyBullet physics (``ModularEnv.advance``) timed apart and
-   subtracted, and on the fake backend (whole tick). The share of CPU time
+   subtracted, and on the fake backend. Beside it: the CPU time and the
+   wall time of the whole ``Daemon.step`` (also the inbox, the link poses
+   of the 3D view every ``poses_every`` ticks, events and the periodic
+   status), physics apart. The share of CPU time
    the hypervisor stole meanwhile (``/proc/stat``) is printed beside it: on
    a virtual machine, a stolen slice inside a tick lands in the tail.
 2. CPU share at 12 Hz for ``--seconds`` paced by ``Daemon.run`` (process
@@ -141,24 +144,51 @@ def tick_latency(policy: RunnerPolicySource, tmp: Path, ticks: int) -> dict[str,
             timer.install()
         wall: list[float] = []
         cpu: list[float] = []
-        daemon.step = _measured(_with_goal(daemon.step), timer if name == "sim" else None, wall, cpu)  # type: ignore[method-assign]
+        whole: list[float] = []
+        enqueue = _timed_sink(daemon)
+        daemon.step = _measured(_with_goal(daemon.step), timer if name == "sim" else None,  # type: ignore[method-assign]
+                                enqueue, wall, cpu, whole)
         daemon.run(threading.Event(), max_ticks=ticks + 10)
         drops = _close(daemon, modules)
-        wall_ms, cpu_ms = 1e3 * np.array(wall[10:]), 1e3 * np.array(cpu[10:])
+        wall_ms, cpu_ms, whole_ms = (1e3 * np.array(a[10:]) for a in (wall, cpu, whole))
         out[name] = {"p50": float(np.percentile(wall_ms, 50)), "p99": float(np.percentile(wall_ms, 99)),
                      "cpu_p50": float(np.percentile(cpu_ms, 50)), "cpu_p99": float(np.percentile(cpu_ms, 99)),
+                     "step_p50": float(np.percentile(whole_ms, 50)), "step_p99": float(np.percentile(whole_ms, 99)),
                      "max": float(wall_ms.max()), "drops": drops, "samples": wall_ms,
                      "physics_ms": 1e3 * timer.total / len(wall) if name == "sim" else 0.0}
     return out
 
 
-def _measured(step: Any, timer: PhysicsTimer | None, wall: list[float], cpu: list[float]) -> Any:
-    """``step`` recording the controller's wall time and the step's CPU time, physics apart."""
+def _timed_sink(daemon: Daemon) -> list[float]:
+    """Time the controller's telemetry enqueue (its sink, called after ``work_s`` is taken); returns the
+    list each tick's enqueue time is appended to."""
+    sink = daemon.controller.sink
+    assert sink is not None
+    times: list[float] = []
+
+    def timed(record: TickRecord) -> object:
+        t0 = time.perf_counter()
+        try:
+            return sink(record)
+        finally:
+            times.append(time.perf_counter() - t0)
+
+    daemon.controller.sink = timed
+    return times
+
+
+def _measured(step: Any, timer: PhysicsTimer | None, enqueue: list[float], wall: list[float], cpu: list[float],
+              whole: list[float]) -> Any:
+    """``step`` recording, physics apart: the wall time of the controller's work plus its telemetry enqueue
+    (``wall``), the step's CPU time (``cpu``) and the whole step's wall time (``whole``: also the inbox, the
+    link poses for the 3D view, events and the periodic status)."""
     def measured(goal: Goal | None = None, lateness: float = 0.0, next_tick: float | None = None) -> TickRecord:
-        c0, p0 = time.thread_time(), timer.cpu if timer else 0.0
+        c0, p0, w0, n0 = time.thread_time(), timer.cpu if timer else 0.0, time.perf_counter(), len(enqueue)
         r: TickRecord = step(goal, lateness, next_tick)
+        physics = timer.last if timer else 0.0
+        whole.append(time.perf_counter() - w0 - physics)
         cpu.append(time.thread_time() - c0 - ((timer.cpu - p0) if timer else 0.0))
-        wall.append(r.work_s - (timer.last if timer else 0.0))
+        wall.append(r.work_s + sum(enqueue[n0:]) - physics)
         return r
 
     return measured
@@ -303,7 +333,7 @@ def plot(path: Path, lat: dict[str, Any]) -> None:
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name in ("sim", "fake"):
         ax.hist(lat[name]["samples"], bins=60, alpha=0.6,
-                label=f"{name} backend" + (" (physics apart)" if name == "sim" else " (whole tick)"))
+                label=f"{name} backend" + (" (physics apart)" if name == "sim" else ""))
     ax.axvline(2.0, color="k", ls="--", label="2 ms target (p99)")
     ax.set_xlabel("daemon work per tick [ms]")
     ax.set_ylabel("ticks")
@@ -344,8 +374,9 @@ def main() -> None:
         for name in ("sim", "fake"):
             r = lat[name]
             print(f"tick {name:4s}: wall p50 {r['p50']:.3f} ms p99 {r['p99']:.3f} ms max {r['max']:.2f} ms | "
-                  f"CPU p50 {r['cpu_p50']:.3f} ms p99 {r['cpu_p99']:.3f} ms | telemetry drops {r['drops']}" + (f"  (physics {r['physics_ms']:.2f} ms/tick apart)"
-                                                       if name == "sim" else ""))
+                  f"CPU p50 {r['cpu_p50']:.3f} ms p99 {r['cpu_p99']:.3f} ms | whole step wall p50 "
+                  f"{r['step_p50']:.3f} ms p99 {r['step_p99']:.3f} ms | telemetry drops {r['drops']}"
+                  + (f"  (physics {r['physics_ms']:.2f} ms/tick apart)" if name == "sim" else ""))
         cpu = cpu_share(policy, tmp, args.seconds)
         print(f"[{time.perf_counter() - t_start:.0f} s]")
         print(f"12 Hz for {cpu['wall']:.1f} s: {cpu['ticks']} ticks ({cpu['rate']:.2f} Hz), CPU {cpu['cpu_pct']:.1f} % "
