@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from inference_paths import DesignPlan, FrozenGNN, NumpyPlan
 from torch import nn
 
 from modules_hw.catalog import DEFAULT_CATALOG as CAT
@@ -51,7 +52,7 @@ from policy.checkpoint import load_checkpoint, make_manifest
 from policy.gnn import GNNConfig, ModularGNN, loop_forward
 from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims, policy_in_dims, policy_inputs, policy_out_dims
-from policy.runtime import DesignPlan, FrozenGNN, NumpyPlan, PolicyRunner
+from policy.runtime import PolicyRunner
 
 CLOCK: Callable[[], float] = time.perf_counter
 
