@@ -234,7 +234,7 @@ def main() -> None:
         t0 = time.perf_counter()
         res = plan(model, design, x0, goals, config=config)
         wall = time.perf_counter() - t0
-        print(f"{label}: mean final cost {score(res.actions):.4f}, {wall:.2f} s  "
+        print(f"{label}: mean final cost {score(res.actions):.6f}, {wall:.2f} s  "
               + ", ".join(f"{k} {v:.2f}" for k, v in res.timings.items()))
         return res.history, wall, score(res.actions)
 
@@ -255,10 +255,11 @@ def main() -> None:
         return
     u_mpc, t_mpc = got
     j_mpc = score(u_mpc.clamp(-1, 1))
-    print(f"mpc.pytorch: mean final cost {j_mpc:.4f}, {t_mpc:.2f} s")
+    print(f"mpc.pytorch: mean final cost {j_mpc:.6f}, {t_mpc:.2f} s")
     if extra is not None:
         print(f"bfloat16 Jacobians: final cost / mpc.pytorch {extra[2] / j_mpc:.6f}, speedup {t_mpc / extra[1]:.2f}")
-    print(f"final cost ours / mpc.pytorch: {j_ours / j_mpc:.6f}")
+    print(f"final cost ours / mpc.pytorch: {j_ours / j_mpc:.8f} (ours - theirs: {j_ours - j_mpc:+.2e}, "
+          f"{'equal or lower' if j_ours <= j_mpc else 'HIGHER'})")
     if args.plot:
         save_plot(args.plot, history, t_ours, (j_mpc, t_mpc))
     print(f"speedup_vs_mpc_pytorch: {t_mpc / t_ours:.2f}")
