@@ -28,7 +28,7 @@ import numpy as np
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
 
-__all__ = ["BackendFault", "JointCommand", "ImuReading", "Feedback", "Backend"]
+__all__ = ["BackendFault", "JointCommand", "ImuReading", "Feedback", "Backend", "clip"]
 
 
 class BackendFault(RobotdError, RuntimeError):
@@ -47,6 +47,21 @@ class JointCommand:
     @classmethod
     def zeros(cls, n: int) -> JointCommand:
         return cls(np.zeros(n), np.zeros(n))
+
+    def clipped(self, vmax: np.ndarray, effort: np.ndarray) -> JointCommand:
+        """A new command with velocities within +-vmax and torques within +-effort (finite values)."""
+        return JointCommand(clip(np.array(self.velocity, dtype=float), -vmax, vmax),
+                            clip(np.array(self.torque, dtype=float), -effort, effort))
+
+
+def clip(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray) -> np.ndarray:
+    """``np.clip(x, lo, hi, out=x)`` for finite ``x`` and ``lo <= hi``, returning ``x``.
+
+    Two ufunc calls, without ``np.clip``'s Python layers: on a control tick's
+    short vectors those cost about 15 us a call, more than the arithmetic.
+    """
+    np.maximum(x, lo, out=x)
+    return np.minimum(x, hi, out=x)
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from modules_hw.backend import Backend, BackendFault, Feedback, JointCommand
+from modules_hw.backend import Backend, BackendFault, Feedback, JointCommand, clip
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
 from policy import layouts
@@ -114,6 +114,8 @@ class Controller:
     ) -> None:
         self.backend = backend
         self.policy_source = policy
+        self._goal_limits = policy.limits
+        """The checkpoint's goal limits (read once: a source builds them on each access)."""
         self.settings = settings
         self.clock = clock
         self.sink = sink
@@ -158,7 +160,7 @@ class Controller:
 
     def set_goal(self, goal: Goal) -> None:
         """A goal arrived (now, by ``clock``). Goals beyond the policy's limits are rejected."""
-        lim = self.policy_source.limits
+        lim = self._goal_limits
         try:
             goal.check_limits(lim.max_speed, lim.max_yaw_rate)
         except MessageError as exc:
@@ -357,7 +359,7 @@ class Controller:
         if self.state != State.ACTIVE or goal is None:
             return JointCommand.zeros(self._num_joints), np.zeros(3)
         velocity = np.array([goal.vx, goal.vy, goal.wz])
-        inputs = self._obs.build(previous, goal_to_displacement(velocity, self.policy_source.limits))
+        inputs = self._obs.build(previous, goal_to_displacement(velocity, self._goal_limits))
         try:
             outputs = self._policy(inputs)
         except RobotdError as exc:
@@ -375,18 +377,18 @@ class Controller:
         Per joint the same operations as :func:`policy.layouts.split_policy_output`
         on its module's output, then the clamps, done for all joints at once.
         """
-        flat = np.concatenate(outputs)
+        flat = np.concatenate(outputs, dtype=np.float64)
         if not np.isfinite(flat).all():
             return None
         m = self._out_map
         lower, upper, vmax, effort = self._limits
-        vel = np.clip(flat[m.velocity_at], -1.0, 1.0)
+        vel = clip(flat[m.velocity_at], -1.0, 1.0)
         vel *= m.vmax
-        np.clip(vel, -vmax, vmax, out=vel)
+        clip(vel, -vmax, vmax)
         vel[((position >= upper) & (vel > 0)) | ((position <= lower) & (vel < 0))] = 0.0
-        tau = np.clip(flat[m.torque_at], -1.0, 1.0)
+        tau = clip(flat[m.torque_at], -1.0, 1.0)
         tau *= m.effort
-        np.clip(tau, -effort, effort, out=tau)
+        clip(tau, -effort, effort)
         return JointCommand(vel, tau)
 
 

@@ -109,10 +109,10 @@ class SimBackend(Backend):
                 f"command needs {vmax.size} velocities and torques (design {env.design.label()}), "
                 f"got {velocity.shape} and {torque.shape}"
             )
-        if not np.all(np.isfinite(velocity)) or not np.all(np.isfinite(torque)):
+        if not (np.isfinite(velocity).all() and np.isfinite(torque).all()):
             raise BackendFault("command holds non-finite values; refusing to send it")
         if self._active:
-            sent = JointCommand(np.clip(velocity, -vmax, vmax), np.clip(torque, -effort, effort))
+            sent = JointCommand(velocity, torque).clipped(vmax, effort)
         else:
             sent = JointCommand.zeros(vmax.size)
         env.command_velocity(sent.velocity)

@@ -249,7 +249,8 @@ def test_commands_follow_each_modules_outputs_in_a_mixed_design() -> None:
 
     design = Design.from_name("lnwwnl")  # leg, wheel, wheel, leg: module types interleaved
     rng = np.random.default_rng(3)
-    outputs = [rng.normal(scale=2.0, size=2 * design.catalog[m.type].num_joints) for m in design.modules]
+    outputs = [rng.normal(scale=2.0, size=2 * design.catalog[m.type].num_joints).astype(np.float32)
+               for m in design.modules]  # float32, as the policy gives them
     ctl, _, _, _ = make("lnwwnl", velocity_scale=0.6, torque_scale=0.3)
     lower, upper, vmax, effort = layouts.joint_limits(design)
     inside = np.clip(rng.normal(scale=0.5, size=design.num_joints), lower, upper)
@@ -268,6 +269,7 @@ def test_commands_follow_each_modules_outputs_in_a_mixed_design() -> None:
         np.testing.assert_array_equal(command.velocity[joints], v, err_msg=node.uid)
         np.testing.assert_array_equal(command.torque[joints], np.clip(t, -0.3 * effort[joints], 0.3 * effort[joints]))
     assert np.any(command.velocity == 0.0) and np.any(command.velocity != 0.0)
+    assert command.velocity.dtype == command.torque.dtype == np.float64
     outputs[2][0] = np.inf
     assert ctl._to_command(outputs, position) is None
 
@@ -330,3 +332,17 @@ def test_non_finite_feedback_latches_safe_stop(field: str) -> None:
     rec = ctl.tick()
     assert ctl.state == State.SAFE_STOP and rec.command is None
     assert any("non-finite feedback" in e.message for e in ctl.drain_events())
+
+
+def test_command_clipping_equals_np_clip_and_leaves_the_input_alone() -> None:
+    from modules_hw.backend import JointCommand
+
+    rng = np.random.default_rng(8)
+    vel, tau = rng.normal(scale=3.0, size=18), rng.normal(scale=3.0, size=18)
+    vmax, effort = rng.uniform(0.5, 2.0, 18), rng.uniform(0.5, 2.0, 18)
+    command = JointCommand(vel.copy(), tau.copy())
+    sent = command.clipped(vmax, effort)
+    np.testing.assert_array_equal(sent.velocity, np.clip(vel, -vmax, vmax))
+    np.testing.assert_array_equal(sent.torque, np.clip(tau, -effort, effort))
+    np.testing.assert_array_equal(command.velocity, vel)  # a new command; the given one is unchanged
+    assert np.any(np.abs(vel) > vmax) and np.any(np.abs(vel) < vmax)

@@ -265,11 +265,11 @@ class CanBackend(Backend):
         if not (np.all(np.isfinite(vel)) and np.all(np.isfinite(torque))):
             self._stop_axes(estop=False)
             raise BackendFault("non-finite joint command refused; axes stopped")
-        vel, torque = np.clip(vel, -self._vmax, self._vmax), np.clip(torque, -self._effort, self._effort)
-        rev_s, drive_t = self.calibration.motor_vel(vel), self.calibration.drive_torque(torque)
+        sent = JointCommand(vel, torque).clipped(self._vmax, self._effort)
+        rev_s, drive_t = self.calibration.motor_vel(sent.velocity), self.calibration.drive_torque(sent.torque)
         for i, (bus, node) in enumerate(self._axes()):
             self._send(bus, od.InputVel(node, float(rev_s[i]), float(drive_t[i])))
-        return JointCommand(vel, torque)
+        return sent
 
     # -- checks ---------------------------------------------------------------------------
 

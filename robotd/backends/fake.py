@@ -102,10 +102,10 @@ class FakeBackend(Backend):
         vel, tau = np.asarray(command.velocity, float), np.asarray(command.torque, float)
         if vel.shape != self._q.shape or tau.shape != self._q.shape:
             raise BackendFault(f"fake backend: command for {vel.shape} joints, design has {self._q.shape}")
-        if not (np.all(np.isfinite(vel)) and np.all(np.isfinite(tau))):
+        if not (np.isfinite(vel).all() and np.isfinite(tau).all()):
             raise BackendFault("fake backend: non-finite command")
         if self.active:
-            sent = JointCommand(np.clip(vel, -self._vmax, self._vmax), np.clip(tau, -self._effort, self._effort))
+            sent = JointCommand(vel, tau).clipped(self._vmax, self._effort)
         else:
             sent = JointCommand.zeros(len(self._names))  # idle actuators: the plant still advances
         self._step(sent)
