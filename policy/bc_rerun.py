@@ -1,0 +1,76 @@
+"""Behaviour cloning again on a finished run's MPC data, with another budget or a warm start.
+
+    python -m policy.bc_rerun --run runs/cpu4 --iteration 1 --steps 8000 --max-seconds 660 \\
+        [--init CKPT] --out runs/cpu4/bc_warm/policy
+
+Trains the run's policy network (``[bc]`` of the run's config, with
+``--steps`` and ``--max-seconds`` instead of its own) on the MPC
+trajectories of ``--iteration``, exactly as the run's ``bc`` stage does,
+fresh or from the weights of ``--init`` (a policy checkpoint of the same
+sizes, as later MBRL iterations warm-start from the previous one). Writes
+the checkpoint to ``--out`` and prints its metric on the training designs.
+The run directory itself is not changed. This is how the shipped policy was
+made (docs/policy_report.md): the fourth run's ``bc`` stage, capped at
+240 s, stopped at 1542 steps with a policy scoring -0.047.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from modules_hw.catalog import DEFAULT_CATALOG
+from policy import eval_report
+from policy.bc import bc_pairs, train_bc
+from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
+from policy.goals import DEFAULT_LIMITS
+from policy.mbrl import Loop, _evaluate
+from policy.mbrl_config import config_to_dict, load_config
+from policy.policy_net import build_policy
+from policy.rundir import RunDir
+from policy.torch_setup import configure_torch
+from policy.trajdata import load_trajdata
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, required=True, help="a run directory of robotd train")
+    ap.add_argument("--iteration", type=int, default=1, help="whose MPC trajectories to clone")
+    ap.add_argument("--steps", type=int, required=True)
+    ap.add_argument("--max-seconds", type=float, default=0.0, help="wall-time cap (0: none)")
+    ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
+    ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.run / "config.toml")
+    cfg = replace(cfg, bc=replace(cfg.bc, steps=args.steps, max_seconds=args.max_seconds))
+    configure_torch(cfg.threads)
+    loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
+    data = [bc_pairs(load_trajdata(loop.traj_path(args.iteration, n)), cfg.bc) for n in loop.names]
+    torch.manual_seed(cfg.seed + args.iteration)
+    if args.init is not None:
+        net = load_checkpoint(args.init, kind="policy")[0].train()
+    else:
+        net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
+    result = train_bc(net, data, cfg.bc, seed=cfg.seed + args.iteration, progress=not args.quiet)
+    note = (f"behaviour cloning on {args.run} iteration {args.iteration}, {result.steps} steps"
+            + (f", warm-started from {args.init}" if args.init else ""))
+    manifest = make_manifest(
+        "policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(), dt=DEFAULT_LIMITS.dt,
+        goal_limits={"max_speed": DEFAULT_LIMITS.max_speed, "max_yaw_rate": DEFAULT_LIMITS.max_yaw_rate},
+        designs=loop.names, trained=True, iteration=args.iteration, train_config=config_to_dict(cfg), note=note,
+    )
+    save_checkpoint(args.out, net, manifest)
+    results = _evaluate(args.out, loop.names, cfg, not args.quiet)
+    means = eval_report.set_means(results)
+    print(json.dumps({"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,
+                      "bc_steps": result.steps, "metric_train": means.get("train")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
