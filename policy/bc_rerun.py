@@ -52,10 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
     data = [bc_pairs(load_trajdata(loop.traj_path(args.iteration, n)), cfg.bc) for n in loop.names]
     torch.manual_seed(cfg.seed + args.iteration)
+    net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
     if args.init is not None:
-        net = load_checkpoint(args.init, kind="policy")[0].train()
-    else:
-        net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
+        start, _ = load_checkpoint(args.init, kind="policy")
+        net.load_state_dict(start.state_dict())  # refuses weights of other sizes
     result = train_bc(net, data, cfg.bc, seed=cfg.seed + args.iteration, progress=not args.quiet)
     note = (f"behaviour cloning on {args.run} iteration {args.iteration}, {result.steps} steps"
             + (f", warm-started from {args.init}" if args.init else ""))
