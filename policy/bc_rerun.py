@@ -26,10 +26,9 @@ import torch
 from modules_hw.catalog import DEFAULT_CATALOG
 from policy import eval_report
 from policy.bc import bc_pairs, train_bc
-from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
-from policy.goals import DEFAULT_LIMITS
+from policy.checkpoint import load_checkpoint, save_checkpoint
 from policy.mbrl import Loop, _evaluate
-from policy.mbrl_config import config_to_dict, load_config
+from policy.mbrl_config import load_config
 from policy.policy_net import build_policy
 from policy.rundir import RunDir
 from policy.torch_setup import configure_torch
@@ -59,12 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     result = train_bc(net, data, cfg.bc, seed=cfg.seed + args.iteration, progress=not args.quiet)
     note = (f"behaviour cloning on {args.run} iteration {args.iteration}, {result.steps} steps"
             + (f", warm-started from {args.init}" if args.init else ""))
-    manifest = make_manifest(
-        "policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(), dt=DEFAULT_LIMITS.dt,
-        goal_limits={"max_speed": DEFAULT_LIMITS.max_speed, "max_yaw_rate": DEFAULT_LIMITS.max_yaw_rate},
-        designs=loop.names, trained=True, iteration=args.iteration, train_config=config_to_dict(cfg), note=note,
-    )
-    save_checkpoint(args.out, net, manifest)
+    save_checkpoint(args.out, net, loop.policy_manifest(args.iteration, note=note))
     results = _evaluate(args.out, loop.names, cfg, not args.quiet)
     means = eval_report.set_means(results)
     print(json.dumps({"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,

@@ -160,14 +160,17 @@ class Loop:
             if i > 1 else build_policy(DEFAULT_CATALOG, self.cfg.bc.gnn())
         )
         result = train_bc(net, data, self.cfg.bc, seed=self.cfg.seed + i, progress=self.progress)
-        manifest = make_manifest(
-            "policy", "gnn", DEFAULT_CATALOG, self.cfg.bc.gnn(), dt=DEFAULT_LIMITS.dt,
-            goal_limits={"max_speed": DEFAULT_LIMITS.max_speed, "max_yaw_rate": DEFAULT_LIMITS.max_yaw_rate},
-            designs=self.names, trained=True, iteration=i, train_config=config_to_dict(self.cfg),
-        )
-        save_checkpoint(self.policy_path(i), net, manifest)
+        save_checkpoint(self.policy_path(i), net, self.policy_manifest(i))
         return {"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,
                 "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs, "bc_steps": result.steps}
+
+    def policy_manifest(self, i: int, **extra: Any) -> dict[str, Any]:
+        """The manifest of iteration ``i``'s cloned policy (``extra``: more fields, e.g. a note)."""
+        return make_manifest(
+            "policy", "gnn", DEFAULT_CATALOG, self.cfg.bc.gnn(), dt=DEFAULT_LIMITS.dt,
+            goal_limits={"max_speed": DEFAULT_LIMITS.max_speed, "max_yaw_rate": DEFAULT_LIMITS.max_yaw_rate},
+            designs=self.names, trained=True, iteration=i, train_config=config_to_dict(self.cfg), **extra,
+        )
 
     def evaluate(self, i: int) -> dict[str, Any]:
         results = _evaluate(self.policy_path(i), design_set(self.cfg.eval.designs), self.cfg, self.progress)

@@ -204,20 +204,18 @@ def collect(
     if not knots or min(knots) < 1:
         raise ValueError(f"knot_every must be positive control-step counts, got {knot_every!r}")
     nproc = workers or os.cpu_count() or 1
-    have = {d.to_json(): _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots)) for d in ds}
+    pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints,
+                                     _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots)))
+               for d in ds}
     tasks = [
-        _Task(d.to_json(), d.label(), s, min(s + chunk, n), seed, T, start_noise, knots)
+        _Task(d.to_json(), d.label(), s, min(s + chunk, p.n), seed, T, start_noise, knots)
         for d in ds
-        for n in [rollouts_per_joint * d.num_joints]
-        for n0 in [_count(have[d.to_json()])]
-        for chunk in [max(1, min(CHUNK, (n - n0) // (4 * nproc)))]
-        for s in range(n0, n, chunk)
+        for p in [pending[d.to_json()]]
+        for chunk in [max(1, min(CHUNK, (p.n - p.filled) // (4 * nproc)))]
+        for s in range(p.filled, p.n, chunk)
     ]
-    pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints, have[d.to_json()]) for d in ds}
-    written = [design_file(out, d) for d in ds if pending[d.to_json()].complete]
-    for d in ds:
-        if pending[d.to_json()].complete:
-            pending.pop(d.to_json())
+    written = [design_file(out, p.design) for p in pending.values() if p.complete]
+    pending = {key: p for key, p in pending.items() if not p.complete}
     with tqdm(total=sum(t.stop - t.start for t in tasks), unit="rollout", disable=not show_progress) as bar:
         for task, arrays in _results(tasks, nproc):
             done = pending[task.design_json].add(task.start, arrays)
@@ -245,10 +243,6 @@ def _close_envs() -> None:
     for env in _ENVS.values():
         env.close()
     _ENVS.clear()
-
-
-def _count(arrays: tuple[np.ndarray, ...] | None) -> int:
-    return 0 if arrays is None else len(arrays[0])
 
 
 def _existing(path: Path, meta: dict[str, Any]) -> tuple[np.ndarray, ...] | None:
