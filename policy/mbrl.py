@@ -18,7 +18,8 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
    with its results to ``RUN/policy``.
 
 An interrupted run started again with the same config resumes at the first
-unfinished stage; per-iteration metrics go to ``metrics.csv``/``.png``,
+unfinished stage; a config that differs only in more ``iterations`` extends
+a run, finished or not; per-iteration metrics go to ``metrics.csv``/``.png``,
 seconds per stage to ``timing.csv``/``.md``.
 """
 
@@ -50,7 +51,7 @@ from policy.rundir import RunDir, atomic_write_text
 from policy.torch_setup import configure_torch
 from policy.trajdata import TrajData, load_trajdata, save_trajdata
 
-__all__ = ["Loop", "run_from_config", "finalise", "CheckpointPolicy"]
+__all__ = ["Loop", "run_from_config", "check_resume", "finalise", "CheckpointPolicy"]
 
 
 class CheckpointPolicy:
@@ -274,9 +275,11 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
     run = RunDir(run_dir)
     stored = run.path / "config.json"
     current = json.dumps(config_to_dict(cfg), indent=1, sort_keys=True)
-    if stored.exists() and stored.read_text() != current:
-        raise TrainConfigError(f"{run_dir} was started with a different config ({stored}); resume with the "
-                               f"same config or start a new run directory")
+    if stored.exists():
+        started = check_resume(json.loads(stored.read_text()), json.loads(current), run_dir)
+        if started < cfg.iterations:
+            run.log(f"extending the run from {started} to {cfg.iterations} iterations")
+            run.marker("final").unlink(missing_ok=True)  # the best of more iterations is exported again
     atomic_write_text(stored, current)
     shutil.copyfile(config_path, run.path / "config.toml")
     configure_torch(cfg.threads)
@@ -284,3 +287,23 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
     summary = Loop(cfg, run, progress=sys.stderr.isatty() or True).execute()
     run.log(f"finished: {json.dumps(summary, default=float)}")
     return 0
+
+
+def check_resume(stored: dict[str, Any], current: dict[str, Any], run_dir: Path) -> int:
+    """May a run started with config ``stored`` go on with ``current``? Returns its old iteration count.
+
+    Everything must be the same, except that ``iterations`` may grow: the
+    run then goes on with the new iterations and exports its best policy
+    again. Anything else (fewer iterations included) names the differing
+    keys and refuses.
+    """
+    differ = sorted(k for k in stored.keys() | current.keys()
+                    if k != "iterations" and stored.get(k) != current.get(k))
+    if differ:
+        raise TrainConfigError(f"{run_dir} was started with a different config (differs in: {', '.join(differ)}); "
+                               f"resume with the same config, only more iterations, or start a new run directory")
+    before, now = int(stored["iterations"]), int(current["iterations"])
+    if now < before:
+        raise TrainConfigError(f"{run_dir} was started with {before} iterations; a resume may add iterations, "
+                               f"not drop them ({now} asked)")
+    return before

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from modules_hw.design import Design
-from policy.mbrl_config import TrainConfigError, load_config
+from policy.mbrl import run_from_config
+from policy.mbrl_config import TrainConfigError, config_to_dict, load_config
 from policy.runtime import PolicyRunner
 
 TINY = """
@@ -74,9 +75,9 @@ def _train(config: Path, run: Path) -> subprocess.Popen[str]:
 
 
 @pytest.mark.slow
-def test_tiny_run_resumes_after_a_kill_and_ships_a_loadable_policy(tmp_path: Path) -> None:
+def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_path: Path) -> None:
     config, run = tmp_path / "tiny.toml", tmp_path / "run"
-    config.write_text(TINY)
+    config.write_text(TINY.replace("iterations = 2", "iterations = 1"))
     first = _train(config, run)
     marker = run / "stages" / "model_1.json"
     deadline = time.monotonic() + 120
@@ -95,8 +96,18 @@ def test_tiny_run_resumes_after_a_kill_and_ships_a_loadable_policy(tmp_path: Pat
     assert "stage collect: already finished, skipped" in log
     assert "stage model_1: already finished, skipped" in log
     assert (run / "iter1" / "model" / "weights.pt").stat().st_mtime_ns == model_stamp
+    first_final = json.loads((run / "stages" / "final.json").read_text())
+    assert first_final["summary"]["best_iteration"] == 1 and not (run / "stages" / "model_2.json").exists()
+
+    # the finished run goes on for a second iteration when its config asks for one more
+    config.write_text(TINY)
+    third = _train(config, run)
+    out, _ = third.communicate(timeout=240)
+    assert third.returncode == 0, out
+    assert "extending the run from 1 to 2 iterations" in (run / "train.log").read_text()
     for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "bc_2", "eval_2", "final"):
         assert (run / "stages" / f"{stage}.json").exists(), stage
+    assert json.loads((run / "stages" / "final.json").read_text())["finished"] > first_final["finished"]
 
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [r["iteration"] for r in rows] == ["1", "2"]
@@ -124,6 +135,29 @@ def test_tiny_run_resumes_after_a_kill_and_ships_a_loadable_policy(tmp_path: Pat
     assert (run / "policy" / "weights.pt").read_bytes() == before  # the run is left alone
     rerun = PolicyRunner.from_checkpoint(tmp_path / "rerun", Design.from_name("lnllnl"))
     assert all(np.isfinite(o).all() for o in rerun.act([np.zeros(8)] + [np.zeros(6)] * 4))
+
+
+def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
+    from policy.mbrl import check_resume
+
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY)
+    stored = json.loads(json.dumps(config_to_dict(load_config(config))))
+    assert check_resume(stored, stored, tmp_path) == 2
+    assert check_resume(stored, {**stored, "iterations": 3}, tmp_path) == 2
+    with pytest.raises(TrainConfigError, match="not drop them"):
+        check_resume(stored, {**stored, "iterations": 1}, tmp_path)
+    changed = {**stored, "bc": {**stored["bc"], "steps": 21}, "seed": 1}
+    with pytest.raises(TrainConfigError, match="differs in: bc, seed"):
+        check_resume(stored, changed, tmp_path)
+    # the command refuses before touching the run directory
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(stored))
+    config.write_text(TINY.replace("steps = 20", "steps = 21"))
+    with pytest.raises(TrainConfigError, match="differs in: bc"):
+        run_from_config(config, run)
+    assert json.loads((run / "config.json").read_text()) == stored
 
 
 def test_config_errors_name_the_problem(tmp_path: Path) -> None:
