@@ -7,7 +7,10 @@ Trains the run's policy network (``[bc]`` of the run's config, with
 ``--steps`` and ``--max-seconds`` instead of its own) on the MPC
 trajectories of ``--iteration``, exactly as the run's ``bc`` stage does,
 fresh or from the weights of ``--init`` (a policy checkpoint of the same
-sizes, as later MBRL iterations warm-start from the previous one). Writes
+sizes, as later MBRL iterations warm-start from the previous one).
+``--iteration 1,2,3`` clones the runs of those iterations together (the
+paper clones only the latest; with a few hundred runs per iteration the
+students overfit it). Writes
 the checkpoint to ``--out`` and prints its metric on the training designs.
 The run directory itself is not changed. This is how the shipped policy was
 made (docs/policy_report.md): the fourth run's ``bc`` stage, capped at
@@ -32,13 +35,14 @@ from policy.mbrl_config import load_config
 from policy.policy_net import build_policy
 from policy.rundir import RunDir
 from policy.torch_setup import configure_torch
-from policy.trajdata import load_trajdata
+from policy.trajdata import TrajData, load_trajdata
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True, help="a run directory of robotd train")
-    ap.add_argument("--iteration", type=int, default=1, help="whose MPC trajectories to clone")
+    ap.add_argument("--iteration", type=_iterations, default=(1,),
+                    help="whose MPC trajectories to clone (a comma list merges iterations)")
     ap.add_argument("--steps", type=int, required=True)
     ap.add_argument("--max-seconds", type=float, default=0.0, help="wall-time cap (0: none)")
     ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
@@ -49,21 +53,32 @@ def main(argv: list[str] | None = None) -> int:
     cfg = replace(cfg, bc=replace(cfg.bc, steps=args.steps, max_seconds=args.max_seconds))
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
-    data = [bc_pairs(load_trajdata(loop.traj_path(args.iteration, n)), cfg.bc) for n in loop.names]
-    torch.manual_seed(cfg.seed + args.iteration)
+    its = args.iteration
+    data = [bc_pairs(TrajData.concat([load_trajdata(loop.traj_path(i, n)) for i in its]), cfg.bc) for n in loop.names]
+    torch.manual_seed(cfg.seed + its[-1])
     net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
     if args.init is not None:
         start, _ = load_checkpoint(args.init, kind="policy")
         net.load_state_dict(start.state_dict())  # refuses weights of other sizes
-    result = train_bc(net, data, cfg.bc, seed=cfg.seed + args.iteration, progress=not args.quiet)
-    note = (f"behaviour cloning on {args.run} iteration {args.iteration}, {result.steps} steps"
+    result = train_bc(net, data, cfg.bc, seed=cfg.seed + its[-1], progress=not args.quiet)
+    note = (f"behaviour cloning on {args.run} iteration {','.join(map(str, its))}, {result.steps} steps"
             + (f", warm-started from {args.init}" if args.init else ""))
-    save_checkpoint(args.out, net, loop.policy_manifest(args.iteration, note=note))
+    save_checkpoint(args.out, net, loop.policy_manifest(its[-1], note=note, cloned_iterations=list(its)))
     results = _evaluate(args.out, loop.names, cfg, not args.quiet)
     means = eval_report.set_means(results)
     print(json.dumps({"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,
-                      "bc_steps": result.steps, "metric_train": means.get("train")}))
+                      "bc_steps": result.steps, "pairs": result.pairs, "metric_train": means.get("train")}))
     return 0
+
+
+def _iterations(text: str) -> tuple[int, ...]:
+    try:
+        its = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give an iteration or a comma list, e.g. 1,2,3") from None
+    if not its or min(its) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: iterations count from 1")
+    return its
 
 
 if __name__ == "__main__":

@@ -124,14 +124,17 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert [o.shape for o in outs] == [(0,), (6,), (6,), (6,), (6,)]
     assert all(np.isfinite(o).all() for o in outs)
 
-    # cloning again on the run's MPC data, warm-started from its policy, into a new checkpoint
+    # cloning again on the run's MPC data of both iterations, warm-started from its policy, into a new checkpoint
     from policy.bc_rerun import main as bc_rerun
 
     before = (run / "policy" / "weights.pt").read_bytes()
-    assert bc_rerun(["--run", str(run), "--iteration", "1", "--steps", "5", "--init", str(run / "policy"),
+    assert bc_rerun(["--run", str(run), "--iteration", "1,2", "--steps", "5", "--init", str(run / "policy"),
                      "--out", str(tmp_path / "rerun"), "--quiet"]) == 0
     again = json.loads((tmp_path / "rerun" / "manifest.json").read_text())
-    assert again["kind"] == "policy" and "warm-started from" in again["note"] and again["iteration"] == 1
+    assert again["kind"] == "policy" and "warm-started from" in again["note"]
+    assert again["iteration"] == 2 and again["cloned_iterations"] == [1, 2]
+    with pytest.raises(SystemExit):
+        bc_rerun(["--run", str(run), "--iteration", "1,x", "--steps", "5", "--out", str(tmp_path / "bad")])
     assert (run / "policy" / "weights.pt").read_bytes() == before  # the run is left alone
     rerun = PolicyRunner.from_checkpoint(tmp_path / "rerun", Design.from_name("lnllnl"))
     assert all(np.isfinite(o).all() for o in rerun.act([np.zeros(8)] + [np.zeros(6)] * 4))
