@@ -11,6 +11,7 @@ vectorised forward pass over a GraphBatch of all of them.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ from policy.mbrl_config import BCConfig
 from policy.policy_net import PolicyLayout, noise_std, policy_forward
 from policy.trajdata import TrajData
 
-__all__ = ["BCData", "bc_pairs", "gaussian_nll", "BCResult", "train_bc"]
+__all__ = ["BCData", "bc_pairs", "gaussian_nll", "BCResult", "annealed_lr", "train_bc"]
 
 
 @dataclass(frozen=True)
@@ -118,6 +119,12 @@ def evaluate_bc(net: ModularGNN, data: Sequence[BCData], torque_weight: float) -
     return float(np.mean(losses)), float(np.mean(mses))
 
 
+def annealed_lr(lr: float, final_factor: float, spent: float) -> float:
+    """Cosine from ``lr`` at ``spent`` = 0 to ``lr * final_factor`` at ``spent`` >= 1."""
+    f = 0.5 * (1.0 + math.cos(math.pi * min(max(spent, 0.0), 1.0)))
+    return lr * (final_factor + (1.0 - final_factor) * f)
+
+
 def train_bc(
     net: ModularGNN, data: Sequence[BCData], cfg: BCConfig, seed: int = 0, progress: bool = True,
     val_fraction: float = 0.1,
@@ -135,14 +142,22 @@ def train_bc(
     layouts_ = [PolicyLayout.of(d) for d in designs]
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     tail: list[float] = []
-    deadline = time.monotonic() + cfg.max_seconds if cfg.max_seconds > 0 else float("inf")
+    start = time.monotonic()
+    deadline = start + cfg.max_seconds if cfg.max_seconds > 0 else float("inf")
     bar = trange(cfg.steps, desc="bc", disable=not progress)
     steps_done = 0
     for step in bar:
-        if time.monotonic() > deadline:
+        now = time.monotonic()
+        if now > deadline:
             bar.write(f"bc: wall-time cap of {cfg.max_seconds:.0f} s reached after {step} steps")
             break
         steps_done = step + 1
+        if cfg.lr_final_factor != 1.0:
+            spent = step / cfg.steps
+            if cfg.max_seconds > 0:
+                spent = max(spent, (now - start) / cfg.max_seconds)
+            for group in opt.param_groups:
+                group["lr"] = annealed_lr(cfg.lr, cfg.lr_final_factor, spent)
         idx = [torch.randint(len(d), (cfg.batch_per_design,), generator=gen) for d in train]
         inputs = [d.inputs[i] + torch.randn(len(i), d.inputs.shape[1], generator=gen) * d.noise
                   for d, i in zip(train, idx, strict=True)]

@@ -45,12 +45,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="whose MPC trajectories to clone (a comma list merges iterations)")
     ap.add_argument("--steps", type=int, required=True)
     ap.add_argument("--max-seconds", type=float, default=0.0, help="wall-time cap (0: none)")
+    ap.add_argument("--lr-final-factor", type=float, default=None,
+                    help="anneal the learning rate to lr x this (default: the run's [bc] setting)")
     ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     cfg = load_config(args.run / "config.toml")
-    cfg = replace(cfg, bc=replace(cfg.bc, steps=args.steps, max_seconds=args.max_seconds))
+    bc = replace(cfg.bc, steps=args.steps, max_seconds=args.max_seconds)
+    if args.lr_final_factor is not None:
+        bc = replace(bc, lr_final_factor=args.lr_final_factor)
+    cfg = replace(cfg, bc=bc)
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
     its = args.iteration

@@ -161,6 +161,10 @@ class BCConfig:
     """Weight of the feed-forward torque NLL."""
     max_seconds: float = 0.0
     """Wall-time cap of each BC stage [s] (0: none); training stops early at the cap."""
+    lr_final_factor: float = 1.0
+    """Cosine-anneal the learning rate to lr x this over the budget (1: constant, the paper's).
+    The budget is ``steps`` or ``max_seconds``, whichever runs out first, so a capped stage
+    still ends annealed."""
     noise_rpy: float = 2e-3
     """Measurement noise std on roll and pitch [rad]."""
     noise_ang_vel: float = 5e-3

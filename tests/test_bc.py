@@ -67,3 +67,39 @@ def test_behaviour_cloning_learns_the_goal_dependence() -> None:
     assert result.val_u_mse < 0.1 * variance, (result, variance)
     assert result.val_loss < before[0] - 0.5
     assert result.pairs > 0
+
+
+def test_annealed_learning_rate_runs_from_lr_to_its_final_factor() -> None:
+    from policy.bc import annealed_lr
+
+    lrs = [annealed_lr(3e-3, 0.1, s) for s in np.linspace(-0.5, 1.5, 41)]
+    assert lrs[0] == 3e-3 and abs(lrs[-1] - 3e-4) < 1e-12
+    assert abs(annealed_lr(3e-3, 0.1, 0.5) - 3e-3 * 0.55) < 1e-12
+    assert all(a >= b for a, b in zip(lrs, lrs[1:], strict=False))
+    assert annealed_lr(3e-3, 1.0, 0.7) == 3e-3  # factor 1: constant, the paper's
+
+
+def test_annealed_cloning_ends_at_the_final_rate_under_a_step_or_time_budget(monkeypatch) -> None:  # noqa: ANN001
+    """The optimiser's last rate is lr x final factor whether the steps or the wall-time cap end training."""
+    from policy import bc as bc_mod
+
+    seen: list[float] = []
+    step = torch.optim.Adam.step
+
+    def record(self, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        seen.append(self.param_groups[0]["lr"])
+        return step(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", record)
+    torch.set_num_threads(1)
+    data = [bc_pairs(_synthetic("wnwwnw", runs=8, steps=6, seed=0), BCConfig())]
+    cfg = BCConfig(steps=20, batch_per_design=8, lr=1e-3, lr_final_factor=0.1)
+    bc_mod.train_bc(build_policy(DEFAULT_CATALOG, TINY), data, cfg, progress=False)
+    assert seen[0] == 1e-3 and seen[-1] < 1.2e-4 and len(seen) == 20
+    # a wall clock that advances 1 s per reading, a 5 s cap: stopped early, yet annealed
+    clock = iter(range(10**6))
+    monkeypatch.setattr(bc_mod.time, "monotonic", lambda: float(next(clock)))
+    seen.clear()
+    result = bc_mod.train_bc(build_policy(DEFAULT_CATALOG, TINY), data,
+                             replace(cfg, steps=1000, max_seconds=5.0), progress=False)
+    assert result.steps < 10 and seen[-1] < 0.25e-3
