@@ -10,8 +10,8 @@ fresh or from the weights of ``--init`` (a policy checkpoint of the same
 sizes, as later MBRL iterations warm-start from the previous one).
 ``--iteration 1,2,3`` clones the runs of those iterations together (the
 paper clones only the latest; with a few hundred runs per iteration the
-students overfit it). Writes
-the checkpoint to ``--out`` and prints its metric on the training designs.
+students overfit it). Writes the checkpoint to ``--out`` and prints its
+metric on the training designs.
 The run directory itself is not changed. This is how the shipped policy was
 made (docs/policy_report.md): the fourth run's ``bc`` stage, capped at
 240 s, stopped at 1542 steps with a policy scoring -0.047.

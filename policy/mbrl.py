@@ -44,7 +44,14 @@ from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs, velocity_matching
 from policy.gnn import ModularGNN
 from policy.goals import DEFAULT_LIMITS, sample_goal_velocities
-from policy.mbrl_config import MBRLConfig, TrainConfigError, TrajOptConfig, config_to_dict, load_config
+from policy.mbrl_config import (
+    MBRLConfig,
+    TrainConfigError,
+    TrajOptConfig,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+)
 from policy.mbrl_model import fit_model
 from policy.policy_net import build_policy
 from policy.rundir import RunDir, atomic_write_text
@@ -276,7 +283,8 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
     stored = run.path / "config.json"
     current = json.dumps(config_to_dict(cfg), indent=1, sort_keys=True)
     if stored.exists():
-        started = check_resume(json.loads(stored.read_text()), json.loads(current), run_dir)
+        before = config_to_dict(config_from_dict(json.loads(stored.read_text()), str(stored)))
+        started = check_resume(json.loads(json.dumps(before)), json.loads(current), run_dir)
         if started < cfg.iterations:
             run.log(f"extending the run from {started} to {cfg.iterations} iterations")
             run.marker("final").unlink(missing_ok=True)  # the best of more iterations is exported again

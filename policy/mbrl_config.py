@@ -266,6 +266,14 @@ def load_config(path: Path) -> MBRLConfig:
         raise TrainConfigError(f"{path}: {exc}") from None
 
 
+def config_from_dict(data: dict[str, Any], where: str) -> MBRLConfig:
+    """A config from its stored dict form; keys it lacks (added to the code since) take their defaults."""
+    try:
+        return _build(MBRLConfig, data, where)
+    except DesignError as exc:
+        raise TrainConfigError(f"{where}: {exc}") from None
+
+
 def config_to_dict(config: MBRLConfig) -> dict[str, Any]:
     """JSON-able form (stored in the run directory and the checkpoint manifest)."""
     out = dataclasses.asdict(config)

@@ -161,6 +161,12 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
     with pytest.raises(TrainConfigError, match="differs in: bc"):
         run_from_config(config, run)
     assert json.loads((run / "config.json").read_text()) == stored
+    # a run started before a setting existed: the missing key counts as its default, not as a difference
+    older = {**stored, "seed": 1, "bc": {k: v for k, v in stored["bc"].items() if k != "lr_final_factor"}}
+    (run / "config.json").write_text(json.dumps(older))
+    config.write_text(TINY)
+    with pytest.raises(TrainConfigError, match=r"differs in: seed\)"):
+        run_from_config(config, run)
 
 
 def test_config_errors_name_the_problem(tmp_path: Path) -> None:
