@@ -58,7 +58,7 @@ from policy.rundir import RunDir, atomic_write_text
 from policy.torch_setup import configure_torch
 from policy.trajdata import TrajData, load_trajdata, save_trajdata
 
-__all__ = ["Loop", "run_from_config", "check_resume", "finalise", "CheckpointPolicy"]
+__all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "finalise", "CheckpointPolicy"]
 
 
 class CheckpointPolicy:
@@ -284,9 +284,11 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
     current = json.dumps(config_to_dict(cfg), indent=1, sort_keys=True)
     if stored.exists():
         before = config_to_dict(config_from_dict(json.loads(stored.read_text()), str(stored)))
-        started = check_resume(json.loads(json.dumps(before)), json.loads(current), run_dir)
+        started, changed = check_resume(json.loads(json.dumps(before)), json.loads(current), run_dir)
         if started < cfg.iterations:
             run.log(f"extending the run from {started} to {cfg.iterations} iterations")
+            if changed:
+                _record_changes(run, started + 1, before, json.loads(current), changed)
             run.marker("final").unlink(missing_ok=True)  # the best of more iterations is exported again
     atomic_write_text(stored, current)
     shutil.copyfile(config_path, run.path / "config.toml")
@@ -297,21 +299,60 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
     return 0
 
 
-def check_resume(stored: dict[str, Any], current: dict[str, Any], run_dir: Path) -> int:
-    """May a run started with config ``stored`` go on with ``current``? Returns its old iteration count.
+EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_seconds", "model.refit_lr_factor",
+                     "model.new_data_fraction")
+"""Settings an extension may change: they govern only the model refits of the iterations to come."""
 
-    Everything must be the same, except that ``iterations`` may grow: the
-    run then goes on with the new iterations and exports its best policy
-    again. Anything else (fewer iterations included) names the differing
+
+def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """Dotted keys (``section.key``, or a top-level key) whose values differ, ``iterations`` left out."""
+    out = []
+    for k in sorted(stored.keys() | current.keys()):
+        a, b = stored.get(k), current.get(k)
+        if k == "iterations" or a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [f"{k}.{kk}" for kk in sorted(a.keys() | b.keys()) if a.get(kk) != b.get(kk)]
+        else:
+            out.append(k)
+    return out
+
+
+def _record_changes(run: RunDir, first: int, before: dict[str, Any], after: dict[str, Any],
+                    changed: list[str]) -> None:
+    """Log the settings an extension changes and append them to ``RUN/config_changes.json``."""
+    def value(cfg: dict[str, Any], key: str) -> Any:
+        section, _, name = key.partition(".")
+        return cfg.get(section, {}).get(name) if name else cfg.get(section)
+
+    entry = {"from_iteration": first, "changes": {k: [value(before, k), value(after, k)] for k in changed}}
+    run.log(f"from iteration {first} on: " + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in entry["changes"].items()))
+    path = run.path / "config_changes.json"
+    history = json.loads(path.read_text()) if path.exists() else []
+    atomic_write_text(path, json.dumps([*history, entry], indent=1))
+
+
+def check_resume(stored: dict[str, Any], current: dict[str, Any], run_dir: Path) -> tuple[int, list[str]]:
+    """May a run started with config ``stored`` go on with ``current``?
+
+    Returns the old iteration count and the settings that change. Everything
+    must be the same, except that ``iterations`` may grow: the run then goes
+    on with the new iterations and exports its best policy again. An
+    extension may also change the settings of :data:`EXTEND_MAY_CHANGE`,
+    which apply to every stage not run yet (the stages already run keep
+    theirs; ``RUN/config_changes.json`` records the change). Anything else (fewer iterations included) names the differing
     keys and refuses.
     """
-    differ = sorted(k for k in stored.keys() | current.keys()
-                    if k != "iterations" and stored.get(k) != current.get(k))
-    if differ:
-        raise TrainConfigError(f"{run_dir} was started with a different config (differs in: {', '.join(differ)}); "
-                               f"resume with the same config, only more iterations, or start a new run directory")
+    differ = _differences(stored, current)
     before, now = int(stored["iterations"]), int(current["iterations"])
+    allowed = set(EXTEND_MAY_CHANGE) if now > before else set()
+    refused = [k for k in differ if k not in allowed]
+    if refused:
+        hint = (f"; when adding iterations, only {', '.join(EXTEND_MAY_CHANGE)} may change" if now > before else
+                "; resume with the same config, only more iterations, or start a new run directory")
+        raise TrainConfigError(f"{run_dir} was started with a different config (differs in: {', '.join(refused)})"
+                               f"{hint}")
     if now < before:
         raise TrainConfigError(f"{run_dir} was started with {before} iterations; a resume may add iterations, "
                                f"not drop them ({now} asked)")
-    return before
+    return before, differ

@@ -82,6 +82,8 @@ class ModelConfig:
     """Learning rate factor of refits (the paper: lr / 4)."""
     weight_decay: float = 1e-4
     """Adam weight decay."""
+    nll_beta: float = 0.0
+    """beta of the beta-NLL loss (0: the paper's plain Gaussian NLL; ``DynamicsModel.loss``)."""
     batch_per_design: int = 500
     """Sequences per design per step."""
     new_data_fraction: float = 0.1

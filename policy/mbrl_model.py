@@ -93,7 +93,8 @@ def _train_config(cfg: MBRLConfig, refit: bool, n_designs: int, seed: int) -> Tr
     steps = m.refit_steps if refit else m.first_steps
     return TrainConfig(
         steps=steps, batch_per_design=m.batch_per_design, lr=m.lr * (m.refit_lr_factor if refit else 1.0),
-        weight_decay=m.weight_decay, seq_start=m.max_seq_len if refit else 1, seq_max=m.max_seq_len,
+        weight_decay=m.weight_decay, nll_beta=m.nll_beta, seq_start=m.max_seq_len if refit else 1,
+        seq_max=m.max_seq_len,
         seq_every=m.seq_len_every, designs_start=n_designs if refit else min(m.designs_start, n_designs),
         designs_every=m.designs_every, val_every=max(steps, 1), val_horizon=m.max_seq_len,
         val_windows=m.val_windows, seed=seed,

@@ -185,12 +185,19 @@ class DynamicsModel(nn.Module):
     # -- multi-step loss and error --------------------------------------------
 
     def loss(self, graph: GraphBatch, states: Mapping[str, Tensor], actions: Mapping[str, Tensor],
-             discount: float = 0.95) -> Tensor:
+             discount: float = 0.95, nll_beta: float = 0.0) -> Tensor:
         """Multi-step Gaussian NLL over recursively predicted states.
 
         ``states[t]`` is [H+1, n_t, S_t] (true states), ``actions[t]`` [H, n_t, A_t].
         Step k's target is the delta from the *predicted* state to the true
         next state; the prediction's mean is integrated for the next step.
+
+        ``nll_beta`` > 0 weights each term by its predicted variance to the
+        power beta, held constant in the gradient (beta-NLL, Seitzer et al.
+        2022): with plain NLL (0, the paper's) a dimension the model cannot
+        yet predict gets a large variance, which divides its mean's gradient
+        by that variance and can stall it there for good; beta 1 gives every
+        mean the gradient of a squared error.
         """
         horizon = next(iter(actions.values())).shape[0]
         s_hat = {t: states[t][0] for t in self.catalog.names}
@@ -205,7 +212,10 @@ class DynamicsModel(nn.Module):
                 mu, logvar = pred[t]
                 target = (state_delta(mt, s_hat[t], states[t][k + 1]) - self._buf("out_mean", t)) / self._buf(
                     "out_std", t)
-                nll = nll + (0.5 * ((target - mu) ** 2 * torch.exp(-logvar) + logvar)).sum()
+                term = 0.5 * ((target - mu) ** 2 * torch.exp(-logvar) + logvar)
+                if nll_beta:
+                    term = term * torch.exp(nll_beta * logvar.detach())
+                nll = nll + term.sum()
                 count += mu.numel()
                 nxt[t] = integrate(mt, s_hat[t], self.denormalise(t, mu))
             total = total + discount**k * nll / max(count, 1)

@@ -47,6 +47,8 @@ class TrainConfig:
     """Adam weight decay."""
     discount: float = 0.95
     """Per-step discount of the multi-step loss."""
+    nll_beta: float = 0.0
+    """beta of the beta-NLL loss (:meth:`DynamicsModel.loss`); 0 is the paper's plain Gaussian NLL."""
     seq_start: int = 1
     """Predicted steps at the start of the sequence-length curriculum."""
     seq_max: int = 9
@@ -160,7 +162,7 @@ class ModelTrainer:
         pick = sorted(self.rng.choice(len(self.names), size=k, replace=False))
         batch = self._batch([self.names[i] for i in pick], self.horizon(self.step), self.cfg.batch_per_design)
         self.model.train()
-        loss = self.model.loss(batch.graph, batch.states, batch.actions, self.cfg.discount)
+        loss = self.model.loss(batch.graph, batch.states, batch.actions, self.cfg.discount, self.cfg.nll_beta)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()

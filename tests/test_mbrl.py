@@ -99,12 +99,19 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     first_final = json.loads((run / "stages" / "final.json").read_text())
     assert first_final["summary"]["best_iteration"] == 1 and not (run / "stages" / "model_2.json").exists()
 
-    # the finished run goes on for a second iteration when its config asks for one more
-    config.write_text(TINY)
+    # the finished run goes on for a second iteration when its config asks for one more, here with
+    # the beta-NLL loss for the refit (a setting an extension may change)
+    config.write_text(TINY.replace("val_windows = 20", "val_windows = 20\nnll_beta = 1.0"))
     third = _train(config, run)
     out, _ = third.communicate(timeout=240)
     assert third.returncode == 0, out
-    assert "extending the run from 1 to 2 iterations" in (run / "train.log").read_text()
+    log = (run / "train.log").read_text()
+    assert "extending the run from 1 to 2 iterations" in log
+    assert "from iteration 2 on: model.nll_beta 0.0 -> 1.0" in log
+    changes = json.loads((run / "config_changes.json").read_text())
+    assert changes == [{"from_iteration": 2, "changes": {"model.nll_beta": [0.0, 1.0]}}]
+    trained = lambda i: json.loads((run / f"iter{i}" / "model" / "manifest.json").read_text())["train"]  # noqa: E731
+    assert trained(1)["nll_beta"] == 0.0 and trained(2)["nll_beta"] == 1.0
     for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "bc_2", "eval_2", "final"):
         assert (run / "stages" / f"{stage}.json").exists(), stage
     assert json.loads((run / "stages" / "final.json").read_text())["finished"] > first_final["finished"]
@@ -146,19 +153,27 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
     config = tmp_path / "tiny.toml"
     config.write_text(TINY)
     stored = json.loads(json.dumps(config_to_dict(load_config(config))))
-    assert check_resume(stored, stored, tmp_path) == 2
-    assert check_resume(stored, {**stored, "iterations": 3}, tmp_path) == 2
+    assert check_resume(stored, stored, tmp_path) == (2, [])
+    assert check_resume(stored, {**stored, "iterations": 3}, tmp_path) == (2, [])
     with pytest.raises(TrainConfigError, match="not drop them"):
         check_resume(stored, {**stored, "iterations": 1}, tmp_path)
     changed = {**stored, "bc": {**stored["bc"], "steps": 21}, "seed": 1}
-    with pytest.raises(TrainConfigError, match="differs in: bc, seed"):
+    with pytest.raises(TrainConfigError, match=r"differs in: bc\.steps, seed\)"):
         check_resume(stored, changed, tmp_path)
+    # an extension may change the refit settings, and nothing else
+    beta = {**stored, "model": {**stored["model"], "nll_beta": 1.0, "refit_max_seconds": 900.0}}
+    with pytest.raises(TrainConfigError, match=r"differs in: model\.nll_beta, model\.refit_max_seconds\)"):
+        check_resume(stored, beta, tmp_path)  # not an extension
+    assert check_resume(stored, {**beta, "iterations": 3}, tmp_path) == (
+        2, ["model.nll_beta", "model.refit_max_seconds"])
+    with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
+        check_resume(stored, {**stored, "iterations": 3, "model": {**stored["model"], "hidden": 8}}, tmp_path)
     # the command refuses before touching the run directory
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(json.dumps(stored))
     config.write_text(TINY.replace("steps = 20", "steps = 21"))
-    with pytest.raises(TrainConfigError, match="differs in: bc"):
+    with pytest.raises(TrainConfigError, match=r"differs in: bc\.steps"):
         run_from_config(config, run)
     assert json.loads((run / "config.json").read_text()) == stored
     # a run started before a setting existed: the missing key counts as its default, not as a difference

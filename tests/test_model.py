@@ -145,3 +145,49 @@ def test_validation_unit_is_floored_for_dimensions_that_barely_move() -> None:
     assert car[3].item() == pytest.approx(0.1 * walker[3].item() / math.sqrt(2), rel=1e-4)
     assert walker[3].item() > 1e-3  # the walker rolls: its own std is its unit
     assert torch.all(car[6:8] > 0.1 * walker[6:8] / math.sqrt(2))  # moving dims keep their own std
+
+
+def test_beta_nll_gives_every_mean_a_squared_error_gradient() -> None:
+    """beta 0 is the plain NLL; beta 1 makes each mean's gradient that of 0.5 (target - mu)^2 (variance held)."""
+    model = _model(3)
+    model.eval()
+    design = Design.from_name("lwllwl")
+    r = synthetic_rollouts(design, 6, 2, seed=4)
+    graph = GraphBatch.repeat(design, 6)
+    sd = {t.name: t.state_dim for t in CAT.types}
+    ad = {t.name: t.action_dim for t in CAT.types}
+    states = graph.pack([torch.from_numpy(r.states[:, :2]).transpose(0, 1)], sd)
+    actions = graph.pack([torch.from_numpy(r.actions[:, :1]).transpose(0, 1)], ad)
+    # Per-type mean gradients through the core's outputs, by hooking the predicted (mu, logvar).
+    grads: dict[float, dict[str, torch.Tensor]] = {}
+    preds: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+    real_predict = model.predict
+
+    def predict(*args):  # type: ignore[no-untyped-def]
+        out = real_predict(*args)
+        for t, (mu, lv) in out.items():
+            mu.retain_grad()
+            preds[t] = (mu, lv)
+        return out
+
+    model.predict = predict  # type: ignore[method-assign]
+    plain = None
+    for beta in (0.0, 1.0):
+        loss = model.loss(graph, states, actions, discount=0.95, nll_beta=beta)
+        if beta == 0.0:
+            plain = float(loss.detach())
+        loss.backward()
+        grads[beta] = {t: mu.grad.clone() for t, (mu, _) in preds.items()}  # type: ignore[union-attr]
+        model.zero_grad()
+    model.predict = real_predict  # type: ignore[method-assign]
+    assert plain is not None and math.isfinite(plain)
+    count = sum(mu.numel() for mu, _ in preds.values())
+    for mt in CAT.types:
+        if mt.name not in preds:
+            continue
+        mu, lv = preds[mt.name]
+        target = (state_delta(mt, states[mt.name][0], states[mt.name][1]) - model._buf("out_mean", mt.name)) \
+            / model._buf("out_std", mt.name)
+        var = torch.exp(lv.detach())
+        torch.testing.assert_close(grads[0.0][mt.name], (mu.detach() - target) / var / count)
+        torch.testing.assert_close(grads[1.0][mt.name], (mu.detach() - target) / count)
