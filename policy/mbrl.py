@@ -325,8 +325,9 @@ def _record_changes(run: RunDir, first: int, before: dict[str, Any], after: dict
         section, _, name = key.partition(".")
         return cfg.get(section, {}).get(name) if name else cfg.get(section)
 
-    entry = {"from_iteration": first, "changes": {k: [value(before, k), value(after, k)] for k in changed}}
-    run.log(f"from iteration {first} on: " + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in entry["changes"].items()))
+    changes = {k: [value(before, k), value(after, k)] for k in changed}
+    entry = {"from_iteration": first, "changes": changes}
+    run.log(f"from iteration {first} on: " + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changes.items()))
     path = run.path / "config_changes.json"
     history = json.loads(path.read_text()) if path.exists() else []
     atomic_write_text(path, json.dumps([*history, entry], indent=1))
