@@ -103,6 +103,10 @@ class ModelConfig:
     refit_max_seconds: float = 0.0
     """Wall-time cap of each refit [s] (0: none)."""
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.nll_beta <= 1.0:
+            raise TrainConfigError(f"model.nll_beta must lie in [0, 1], got {self.nll_beta!r}")
+
     def gnn(self) -> GNNConfig:
         """The GNN sizes of the model."""
         return GNNConfig(internal=self.internal, message=self.message, lstm_hidden=self.lstm_hidden,

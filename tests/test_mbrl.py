@@ -198,6 +198,9 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text("[collect]\nknot_every = [10, 0]\n")
     with pytest.raises(TrainConfigError, match="knot_every"):
         load_config(bad)
+    bad.write_text("[model]\nnll_beta = 1.5\n")
+    with pytest.raises(TrainConfigError, match=r"model\.nll_beta must lie in \[0, 1\], got 1\.5"):
+        load_config(bad)
     with pytest.raises(TrainConfigError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
     good = tmp_path / "good.toml"

@@ -34,11 +34,13 @@ def test_train_model_writes_a_checkpoint_and_resumes(tmp_path: Path) -> None:
     model, manifest = load_checkpoint(out, kind="model")
     assert isinstance(model, DynamicsModel) and manifest["step"] == 20
     assert manifest["train_episodes"] == {"wnwwnw": 18, "lwllwl": 18}
-    second = _train(*common, "--steps", "30", "--resume")
+    assert manifest["train_config"]["nll_beta"] == 0.0
+    second = _train(*common, "--steps", "30", "--resume", "--nll-beta", "0.5")
     assert second.returncode == 0, second.stderr
     _, manifest = load_checkpoint(out, kind="model")
     assert manifest["step"] == 30
     assert manifest["evaluation"]["step"] == 30
+    assert manifest["train_config"]["nll_beta"] == 0.5
 
 
 def test_train_reports_missing_data_and_bad_options(tmp_path: Path) -> None:
@@ -48,3 +50,6 @@ def test_train_reports_missing_data_and_bad_options(tmp_path: Path) -> None:
     assert half.returncode == 2 and "--config FILE and --run DIR" in half.stderr
     none = _train()
     assert none.returncode == 2 and "--stage model" in none.stderr
+    beta = _train("--stage", "model", "--data", str(tmp_path), "--designs", "llllll", "--out", str(tmp_path / "m"),
+                  "--nll-beta", "2")
+    assert beta.returncode == 2 and "--nll-beta must lie in [0, 1], got 2.0" in beta.stderr

@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--designs-every", type=int, default=1500, help="steps per +1 design per step (default 1500)")
     p.add_argument("--max-episodes", type=int, default=None, help="use at most N training rollouts per design")
     p.add_argument("--no-normalise", action="store_true", help="train without input/output normalisation")
+    p.add_argument("--nll-beta", type=float, default=0.0,
+                   help="beta-NLL loss in [0, 1] (default 0, the paper's plain Gaussian NLL; 1: squared-error "
+                        "gradients for the means)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a checkpoint")
@@ -88,10 +91,12 @@ def _run_model(args: argparse.Namespace) -> int:
         raise ConfigError(f"--designs {args.designs!r}: {exc}") from exc
     if min(args.steps, args.batch, args.val_every, args.hidden, args.layers) < 1:
         raise ConfigError("--steps, --batch, --val-every, --hidden and --layers must be at least 1")
+    if not 0.0 <= args.nll_beta <= 1.0:
+        raise ConfigError(f"--nll-beta must lie in [0, 1], got {args.nll_beta}")
     gnn = GNNConfig(internal=args.internal, message=args.message, hidden=args.hidden, mlp_layers=args.layers)
     train = TrainConfig(steps=args.steps, batch_per_design=args.batch, val_every=args.val_every,
                         seq_every=args.seq_every, designs_every=args.designs_every,
-                        normalise=not args.no_normalise, seed=args.seed)
+                        normalise=not args.no_normalise, nll_beta=args.nll_beta, seed=args.seed)
     run = ModelRun(args.data, tuple(names), args.out, args.arch, gnn, train, max_episodes=args.max_episodes,
                    resume=args.resume, progress=not args.quiet)
     result = run_model_training(run)
