@@ -17,7 +17,13 @@ in PyBullet and recursively on the model's mean. Per body displacement
 - ``gain``: the least-squares factor ``model ~ gain x sim`` (1: the right
   size; 0: no response; below 1: under-predicted).
 
+With ``--mpc`` it also scores the model as a teacher: MPC (box-DDP on the
+model, executed in PyBullet, the settings of the MBRL configs) on the six
+test goals from rest, with the velocity-matching metric per goal and their
+mean (:func:`mpc_score`).
+
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw
+    python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --design llllll --mpc
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import torch
 
 from modules_hw.design import Design
 
-__all__ = ["ActionResponse", "action_response", "response_figures", "main"]
+__all__ = ["ActionResponse", "action_response", "response_figures", "mpc_score", "main"]
 
 
 @dataclass(frozen=True)
@@ -91,6 +97,23 @@ def action_response(model: torch.nn.Module, design: Design, samples: int = 24, s
     return ActionResponse(design.label(), tup(r2), tup(gain), tup(rms), samples, steps)  # type: ignore[arg-type]
 
 
+def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (10, 6), replans: int = 4,
+              seed: int = 0) -> tuple[float, list[float]]:
+    """The model as a teacher: velocity-matching metric of MPC on the six test goals (mean, per goal)."""
+    from policy.evaluate import velocity_matching
+    from policy.goals import DEFAULT_LIMITS, test_goal_velocities
+    from policy.mbrl_config import TrajOptConfig
+    from policy.mpc import ddp_planner, run_mpc
+
+    goals = test_goal_velocities(DEFAULT_LIMITS)
+    tcfg = TrajOptConfig(horizon=20, execute=10, replans=replans, iters_first=iters[0], iters_after=iters[1])
+    res = run_mpc(design, goals, ddp_planner(model, design, 20, DEFAULT_LIMITS.dt), tcfg,  # type: ignore[arg-type]
+                  seed=seed)
+    scores = [float(velocity_matching(res.data.states[b, :, :12], res.data.goals[b], res.data.dt))
+              for b in range(len(goals))]
+    return float(np.mean(scores)), scores
+
+
 def main(argv: list[str] | None = None) -> int:
     from policy.checkpoint import load_checkpoint
 
@@ -99,20 +122,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--design", action="append", required=True, help="6-letter design name (repeatable)")
     p.add_argument("--samples", type=int, default=24)
     p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--mpc", action="store_true", help="also score MPC on the model on the six test goals")
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     model, _ = load_checkpoint(args.model, kind="model")
     model.requires_grad_(False)
     if not args.json:
-        print(f"{'design':8s} {'R2 x':>7s} {'R2 y':>7s} {'R2 yaw':>7s} {'gain x':>7s} {'gain y':>7s} {'gain yaw':>8s}")
+        print(f"{'design':8s} {'R2 x':>7s} {'R2 y':>7s} {'R2 yaw':>7s} {'gain x':>7s} {'gain y':>7s} {'gain yaw':>8s}"
+              + ("  MPC (+x +y +yaw -x -y -yaw)" if args.mpc else ""))
     for name in args.design:
-        res = action_response(model, Design.from_name(name), args.samples, args.steps)
+        design = Design.from_name(name)
+        res = action_response(model, design, args.samples, args.steps)
+        row: dict[str, object] = asdict(res)
+        mpc = ""
+        if args.mpc:
+            mean, per_goal = mpc_score(model, design)
+            row["mpc_metric"], row["mpc_per_goal"] = mean, per_goal
+            mpc = f"  {mean:6.3f} (" + " ".join(f"{v:.2f}" for v in per_goal) + ")"
         if args.json:
-            print(json.dumps(asdict(res)))
+            print(json.dumps(row), flush=True)
         else:
             print(f"{name:8s} " + " ".join(f"{v:7.3f}" for v in res.r2) + " "
-                  + " ".join(f"{v:7.3f}" for v in res.gain))
+                  + " ".join(f"{v:7.3f}" for v in res.gain) + mpc, flush=True)
     return 0
 
 

@@ -55,14 +55,10 @@ def run_variant(variant: str, design: Design, data: list[Path], steps: int, batc
                 mpc_iters: tuple[int, int] = (10, 6)) -> dict[str, Any]:
     """Train one variant's model, then probe it and run MPC on the six test goals."""
     from policy.data import load_rollouts
-    from policy.evaluate import velocity_matching
     from policy.gnn import GNNConfig
-    from policy.goals import DEFAULT_LIMITS, test_goal_velocities
-    from policy.mbrl_config import TrajOptConfig
     from policy.mbrl_model import merge_rollouts
     from policy.model import DynamicsModel
-    from policy.model_probe import action_response
-    from policy.mpc import ddp_planner, run_mpc
+    from policy.model_probe import action_response, mpc_score
     from policy.train_model import ModelTrainer, TrainConfig, build_core
 
     name = design.label()
@@ -86,10 +82,7 @@ def run_variant(variant: str, design: Design, data: list[Path], steps: int, batc
     val_res = trainer.validate()
     model.eval().requires_grad_(False)
     probe = action_response(model, design)
-    goals = test_goal_velocities(DEFAULT_LIMITS)
-    tcfg = TrajOptConfig(horizon=20, execute=10, replans=4, iters_first=mpc_iters[0], iters_after=mpc_iters[1])
-    res = run_mpc(design, goals, ddp_planner(model, design, 20, DEFAULT_LIMITS.dt), tcfg, seed=0)
-    scores = [velocity_matching(res.data.states[b, :, :12], res.data.goals[b], res.data.dt) for b in range(len(goals))]
+    _, scores = mpc_score(model, design, mpc_iters)
     return {"variant": variant, "train_rollouts": int(train.num_episodes), "steps": steps, "batch": batch,
             "train_seconds": seconds, "val_error": float(val_res["error"]), "val_baseline": float(val_res["baseline"]),
             "probe": asdict(probe), "mpc_per_goal": [float(s) for s in scores], "mpc_metric": float(np.mean(scores))}

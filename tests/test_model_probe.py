@@ -10,7 +10,7 @@ from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
 from policy.gnn import GNNConfig
 from policy.model import DynamicsModel
-from policy.model_probe import action_response, response_figures
+from policy.model_probe import action_response, mpc_score, response_figures
 from policy.train_model import build_core
 
 
@@ -43,3 +43,10 @@ def test_a_model_that_predicts_no_change_has_no_response() -> None:
     assert res.gain == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
     assert max(res.r2) <= 1e-9
 
+
+
+def test_mpc_on_a_model_that_predicts_no_change_does_not_move_the_robot() -> None:
+    """Planning on a model with no response finds no control worth its cost: the metric is about 0."""
+    mean, per_goal = mpc_score(_still_model("wnwwnw"), Design.from_name("wnwwnw"), iters=(2, 1), replans=1)
+    assert len(per_goal) == 6
+    assert abs(mean) < 0.05 and max(abs(v) for v in per_goal) < 0.1, per_goal
