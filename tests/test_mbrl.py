@@ -219,6 +219,12 @@ def test_shipped_configs_load() -> None:
     data = load_config(root / "cpu_data.toml")
     assert data.collect.rollouts_per_joint == 3 * cpu.collect.rollouts_per_joint and data.model == replace(
         long.model, first_max_seconds=data.model.first_max_seconds)
+    # the beta-NLL configs: cpu_data.toml with the loss and the refits changed, nothing else
+    refits = {"nll_beta": 1.0, "refit_steps": 1000, "refit_max_seconds": 900.0}
+    extend = load_config(root / "cpu_data_beta.toml")
+    assert extend == replace(data, iterations=5, model=replace(data.model, **refits))
+    beta = load_config(root / "cpu_beta.toml")
+    assert beta == replace(data, iterations=2, model=replace(data.model, first_max_seconds=2400.0, **refits))
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
