@@ -287,8 +287,9 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
         started, changed = check_resume(json.loads(json.dumps(before)), json.loads(current), run_dir)
         if started < cfg.iterations:
             run.log(f"extending the run from {started} to {cfg.iterations} iterations")
-            if changed:
-                _record_changes(run, started + 1, before, json.loads(current), changed)
+            if changed:  # they apply from the first model stage not run yet
+                first = next((i for i in range(1, cfg.iterations + 1) if not run.done(f"model_{i}")), started + 1)
+                _record_changes(run, first, before, json.loads(current), changed)
             run.marker("final").unlink(missing_ok=True)  # the best of more iterations is exported again
     atomic_write_text(stored, current)
     shutil.copyfile(config_path, run.path / "config.toml")
@@ -341,8 +342,8 @@ def check_resume(stored: dict[str, Any], current: dict[str, Any], run_dir: Path)
     on with the new iterations and exports its best policy again. An
     extension may also change the settings of :data:`EXTEND_MAY_CHANGE`,
     which apply to every stage not run yet (the stages already run keep
-    theirs; ``RUN/config_changes.json`` records the change). Anything else (fewer iterations included) names the differing
-    keys and refuses.
+    theirs; ``RUN/config_changes.json`` records the change). Anything else
+    (fewer iterations included) names the differing keys and refuses.
     """
     differ = _differences(stored, current)
     before, now = int(stored["iterations"]), int(current["iterations"])
