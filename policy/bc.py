@@ -66,17 +66,24 @@ def bc_pairs(traj: TrajData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS)
     return BCData(traj.design, f(inputs), f(np.clip(u, -1, 1)), f(np.clip(tau, -1, 1)), f(tau != 0), f(std))
 
 
-def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor) -> Tensor:
-    """Elementwise Gaussian negative log-likelihood (without the constant)."""
-    return 0.5 * (logvar + (target - mean).square() * torch.exp(-logvar))
+def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor, beta: float = 0.0) -> Tensor:
+    """Elementwise Gaussian negative log-likelihood (without the constant).
+
+    ``beta`` > 0 is the beta-NLL of Seitzer et al. (2022): each term times the
+    predicted variance to the power ``beta``, held constant in the gradient, so
+    that a target the network predicts badly cannot lose its mean's gradient
+    by raising its variance (beta 1: the mean's gradient is that of a squared error).
+    """
+    nll = 0.5 * (logvar + (target - mean).square() * torch.exp(-logvar))
+    return nll * torch.exp(beta * logvar.detach()) if beta else nll
 
 
 def _loss(out: tuple[Tensor, Tensor], layout: PolicyLayout, u: Tensor, tau: Tensor, mask: Tensor,
-          torque_weight: float) -> Tensor:
+          torque_weight: float, beta: float = 0.0) -> Tensor:
     mean, logvar = out
     uc, tc = torch.from_numpy(layout.u_cols), torch.from_numpy(layout.tau_cols)
-    nll_u = gaussian_nll(mean[:, uc], logvar[:, uc], u).mean()
-    nll_tau = (gaussian_nll(mean[:, tc], logvar[:, tc], tau) * mask).sum() / mask.sum().clamp(min=1.0)
+    nll_u = gaussian_nll(mean[:, uc], logvar[:, uc], u, beta).mean()
+    nll_tau = (gaussian_nll(mean[:, tc], logvar[:, tc], tau, beta) * mask).sum() / mask.sum().clamp(min=1.0)
     return nll_u + torque_weight * nll_tau
 
 
@@ -85,9 +92,9 @@ class BCResult:
     """Training figures of one behaviour-cloning stage."""
 
     train_loss: float
-    """Mean loss over the last 10% of steps."""
+    """Mean training objective over the last 10% of steps (with ``nll_beta`` if set)."""
     val_loss: float
-    """Loss on held-out pairs (noise-free), NaN when there are none."""
+    """Plain NLL (beta 0) on held-out pairs (noise-free), NaN when there are none."""
     val_u_mse: float
     """Mean squared error of the velocity set points on held-out pairs."""
     pairs: int
@@ -163,7 +170,7 @@ def train_bc(
                   for d, i in zip(train, idx, strict=True)]
         outs = policy_forward(net, designs, inputs)
         loss = torch.stack([
-            _loss(o, lay, d.u[i], d.tau[i], d.tau_mask[i], cfg.torque_weight)
+            _loss(o, lay, d.u[i], d.tau[i], d.tau_mask[i], cfg.torque_weight, cfg.nll_beta)
             for o, lay, d, i in zip(outs, layouts_, train, idx, strict=True)
         ]).mean()
         opt.zero_grad(set_to_none=True)

@@ -47,14 +47,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-seconds", type=float, default=0.0, help="wall-time cap (0: none)")
     ap.add_argument("--lr-final-factor", type=float, default=None,
                     help="anneal the learning rate to lr x this (default: the run's [bc] setting)")
+    ap.add_argument("--nll-beta", type=float, default=None,
+                    help="beta-NLL exponent of the cloning loss in [0, 1] (default: the run's [bc] setting)")
     ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.nll_beta is not None and not 0.0 <= args.nll_beta <= 1.0:
+        ap.error(f"--nll-beta must lie in [0, 1], got {args.nll_beta}")
     cfg = load_config(args.run / "config.toml")
     bc = replace(cfg.bc, steps=args.steps, max_seconds=args.max_seconds)
     if args.lr_final_factor is not None:
         bc = replace(bc, lr_final_factor=args.lr_final_factor)
+    if args.nll_beta is not None:
+        bc = replace(bc, nll_beta=args.nll_beta)  # BCConfig refuses values outside [0, 1]
     cfg = replace(cfg, bc=bc)
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)

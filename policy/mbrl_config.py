@@ -165,6 +165,9 @@ class BCConfig:
     """Samples per design per step (all designs every step)."""
     torque_weight: float = 0.25
     """Weight of the feed-forward torque NLL."""
+    nll_beta: float = 0.0
+    """beta-NLL exponent of the cloning loss in [0, 1] (0: the paper's plain Gaussian NLL).
+    The validation loss stays the plain NLL, comparable across betas."""
     max_seconds: float = 0.0
     """Wall-time cap of each BC stage [s] (0: none); training stops early at the cap."""
     lr_final_factor: float = 1.0
@@ -179,6 +182,10 @@ class BCConfig:
     """Measurement noise std on joint angles [rad]."""
     noise_joint_vel: float = 5e-2
     """Measurement noise std on joint velocities [rad/s]."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.nll_beta <= 1.0:
+            raise TrainConfigError(f"bc.nll_beta must lie in [0, 1], got {self.nll_beta!r}")
 
     def gnn(self) -> GNNConfig:
         """The GNN sizes of the policy."""

@@ -103,3 +103,38 @@ def test_annealed_cloning_ends_at_the_final_rate_under_a_step_or_time_budget(mon
     result = bc_mod.train_bc(build_policy(DEFAULT_CATALOG, TINY), data,
                              replace(cfg, steps=1000, max_seconds=5.0), progress=False)
     assert result.steps < 10 and seen[-1] < 0.25e-3
+
+
+def test_beta_nll_gives_the_mean_a_squared_error_gradient_at_beta_one() -> None:
+    """beta 0: d/dmean = (mean - y) / var (the paper's NLL); beta 1: (mean - y), whatever the variance."""
+    from policy.bc import gaussian_nll
+
+    target = torch.tensor([0.3, -0.2, 0.9])
+    logvar = torch.tensor([-2.0, 0.0, 1.5])
+    for beta, expect in ((0.0, lambda m: (m - target) / logvar.exp()), (1.0, lambda m: m - target)):
+        mean = torch.tensor([0.1, 0.4, -0.5], requires_grad=True)
+        lv = logvar.clone().requires_grad_(True)
+        gaussian_nll(mean, lv, target, beta).sum().backward()
+        torch.testing.assert_close(mean.grad, 0.5 * 2 * expect(mean.detach()))
+        # the variance's own gradient keeps the plain NLL's sign, scaled by var^beta
+        plain = 0.5 * (1 - (target - mean.detach()).square() * torch.exp(-logvar))
+        torch.testing.assert_close(lv.grad, plain * torch.exp(beta * logvar))
+
+
+def test_bc_nll_beta_outside_zero_one_is_refused() -> None:
+    import pytest
+
+    from policy.mbrl_config import TrainConfigError
+
+    with pytest.raises(TrainConfigError, match=r"bc\.nll_beta must lie in \[0, 1\], got -0\.5"):
+        BCConfig(nll_beta=-0.5)
+
+
+def test_behaviour_cloning_with_beta_nll_still_learns() -> None:
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    cfg = BCConfig(steps=200, batch_per_design=64, lr=3e-3, nll_beta=1.0)
+    data = [bc_pairs(_synthetic(n, runs=40, steps=12, seed=i), cfg) for i, n in enumerate(["wnwwnw", "lnllnl"])]
+    result = train_bc(build_policy(DEFAULT_CATALOG, TINY), data, cfg, seed=0, progress=False)
+    variance = float(np.mean([float(d.u.var()) for d in data]))
+    assert result.val_u_mse < 0.1 * variance, (result, variance)
