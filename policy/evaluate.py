@@ -133,8 +133,12 @@ class EvalSettings:
     """Goal limits (test goals at 75% of them)."""
     latency: bool = True
     """Apply each action one step late, as in training (the policy sees the previous observation)."""
+    start_noise: bool = False
+    """Start each test run from a perturbed rest pose (the collect stage's start noise: joint
+    angles uniform within +-pi/8, velocities within +-10% of vmax). Off (the paper's test): every
+    run starts from the same settled rest pose, the simulation is deterministic and ``seed`` changes nothing."""
     seed: int = 0
-    """Reset seed of the first test goal (+1 per goal)."""
+    """With ``start_noise``: seed of the first test goal's start draw (+1 per goal)."""
 
 
 def evaluate_design(design: Design, controller: Controller, settings: EvalSettings) -> DesignResult:
@@ -144,7 +148,7 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
     scores: list[float] = []
     flips = 0
     goals = test_goal_velocities(settings.limits)
-    with ModularEnv(design) as env:
+    with ModularEnv(design, start_noise=settings.start_noise) as env:
         for k, goal in enumerate(goals):
             states = env.reset(seed=settings.seed + k)
             observed = states

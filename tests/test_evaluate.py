@@ -70,6 +70,21 @@ def test_turning_controller_scores_on_yaw_goals_only() -> None:
     assert wrong.per_goal[2] < 0 and wrong.per_goal[5] < 0
 
 
+def test_start_noise_makes_the_seed_matter_and_without_it_runs_are_identical() -> None:
+    d = Design.from_name("wnwwnw")
+    sign, mask = _yaw_per_drive(d), _drive_mask(d)
+
+    def turn(states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+        return sign * np.sign(goal[2]) * 0.5 * mask
+
+    run = lambda **kw: evaluate_design(d, turn, EvalSettings(windows=1, **kw)).per_goal  # noqa: E731
+    assert run(seed=0) == run(seed=7)  # the paper's test: one settled rest pose, deterministic
+    noisy = run(start_noise=True, seed=0)
+    assert noisy == run(start_noise=True, seed=0)
+    assert noisy != run(start_noise=True, seed=7) and noisy != run(seed=0)
+    assert noisy[2] > 0.1 and noisy[5] > 0.1  # still turns the right way from a perturbed pose
+
+
 def test_workers_give_the_same_results_and_reports(tmp_path: Path) -> None:
     names = ["wnwwnw", "wnwwnl"]
     serial = evaluate_designs(names, ZeroFactory(), SETTINGS, workers=1, progress=False)
@@ -116,6 +131,9 @@ def test_eval_command_prints_json_and_writes_reports(tmp_path: Path) -> None:
     bad = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(tmp_path / "nope")],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "manifest.json is missing" in bad.stderr
+    seed = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--seed", "3"],
+                          capture_output=True, text=True, timeout=60)
+    assert seed.returncode == 2 and "--seed changes nothing without --start-noise" in seed.stderr
 
 
 def test_shipped_policy_is_complete_and_runs() -> None:

@@ -7,7 +7,8 @@
     robotd eval --policy runs/cpu/policy --designs train --also hc-mlp=runs/cpu/hc_mlp/policy
 
 Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
-the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each;
+the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each
+(``--start-noise``: from perturbed rest poses, drawn from ``--seed``);
 writes ``eval.csv``, ``eval.md`` and a box plot ``eval.png`` of the training
 vs transfer designs to ``--out``, prints the markdown table (or, with
 ``--json``, the per-design values and set means).
@@ -31,7 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("eval-results"), help="directory for eval.csv/.md/.png")
     p.add_argument("--also", action="append", default=[], metavar="LABEL=CKPT",
                    help="another policy evaluated on the same designs, drawn beside it in the box plot")
-    p.add_argument("--seed", type=int, default=0, help="reset seed of the first test goal")
+    p.add_argument("--start-noise", action="store_true",
+                   help="start each run from a perturbed rest pose (joint angles +-pi/8, velocities +-10%% of "
+                        "vmax) instead of the same settled one; --seed picks the draw")
+    p.add_argument("--seed", type=int, default=None,
+                   help="with --start-noise: seed of the first test goal's start draw (default 0)")
     p.add_argument("--json", action="store_true", help="print per-design values and set means as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -67,11 +72,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.windows < 1:
         raise ConfigError("--windows must be at least 1")
+    if args.seed is not None and not args.start_noise:
+        raise ConfigError("--seed changes nothing without --start-noise: every test run starts from the same "
+                          "settled rest pose and the simulation is deterministic")
     names = _designs(args.designs)
     policies = {"policy": args.policy, **_others(args.also)}
     for path in policies.values():
         read_manifest(path, kind="policy")  # a clear error before any simulation starts
-    settings = EvalSettings(windows=args.windows, seed=args.seed)
+    settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0)
     workers = default_workers(args.workers)
     results = {label: evaluate_designs(names, CheckpointPolicy(path), settings, workers, not args.quiet)
                for label, path in policies.items()}
