@@ -24,6 +24,7 @@ mean (:func:`mpc_score`).
 
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --design llllll --mpc
+    python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --mpc --mpc-execute 5 --mpc-iters 12,9
 """
 
 from __future__ import annotations
@@ -98,15 +99,19 @@ def action_response(model: torch.nn.Module, design: Design, samples: int = 24, s
 
 
 def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (10, 6), replans: int = 4,
-              seed: int = 0) -> tuple[float, list[float]]:
-    """The model as a teacher: velocity-matching metric of MPC on the six test goals (mean, per goal)."""
+              seed: int = 0, execute: int = 10) -> tuple[float, list[float]]:
+    """The model as a teacher: velocity-matching metric of MPC on the six test goals (mean, per goal).
+
+    Each run is ``replans`` solves of horizon 20 (DDP iterations ``iters``: first solve, later
+    ones), executing ``execute`` steps of each.
+    """
     from policy.evaluate import velocity_matching
     from policy.goals import DEFAULT_LIMITS, test_goal_velocities
     from policy.mbrl_config import TrajOptConfig
     from policy.mpc import ddp_planner, run_mpc
 
     goals = test_goal_velocities(DEFAULT_LIMITS)
-    tcfg = TrajOptConfig(horizon=20, execute=10, replans=replans, iters_first=iters[0], iters_after=iters[1])
+    tcfg = TrajOptConfig(horizon=20, execute=execute, replans=replans, iters_first=iters[0], iters_after=iters[1])
     res = run_mpc(design, goals, ddp_planner(model, design, 20, DEFAULT_LIMITS.dt), tcfg,  # type: ignore[arg-type]
                   seed=seed)
     scores = [float(velocity_matching(res.data.states[b, :, :12], res.data.goals[b], res.data.dt))
@@ -123,8 +128,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=24)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--mpc", action="store_true", help="also score MPC on the model on the six test goals")
+    p.add_argument("--mpc-execute", type=int, default=10, choices=(1, 2, 4, 5, 10, 20),
+                   help="with --mpc: steps executed per solve (a run is always 40 steps; default 10, the paper's)")
+    p.add_argument("--mpc-iters", default="10,6",
+                   help="with --mpc: DDP iterations of the first and later solves (default 10,6; the paper: 12,9)")
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
     args = p.parse_args(argv)
+    try:
+        iters = tuple(int(v) for v in args.mpc_iters.split(","))
+    except ValueError:
+        iters = ()
+    if len(iters) != 2 or min(iters) < 1:
+        p.error(f"--mpc-iters {args.mpc_iters!r}: give two positive counts, e.g. 12,9")
     torch.set_num_threads(1)
     model, _ = load_checkpoint(args.model, kind="model")
     model.requires_grad_(False)
@@ -137,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         row: dict[str, object] = asdict(res)
         mpc = ""
         if args.mpc:
-            mean, per_goal = mpc_score(model, design)
+            mean, per_goal = mpc_score(model, design, iters, 40 // args.mpc_execute,  # type: ignore[arg-type]
+                                       execute=args.mpc_execute)
             row["mpc_metric"], row["mpc_per_goal"] = mean, per_goal
             mpc = f"  {mean:6.3f} (" + " ".join(f"{v:.2f}" for v in per_goal) + ")"
         if args.json:

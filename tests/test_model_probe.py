@@ -50,3 +50,13 @@ def test_mpc_on_a_model_that_predicts_no_change_does_not_move_the_robot() -> Non
     mean, per_goal = mpc_score(_still_model("wnwwnw"), Design.from_name("wnwwnw"), iters=(2, 1), replans=1)
     assert len(per_goal) == 6
     assert abs(mean) < 0.05 and max(abs(v) for v in per_goal) < 0.1, per_goal
+
+
+def test_probe_refuses_a_malformed_mpc_iterations_pair(capsys: pytest.CaptureFixture[str]) -> None:
+    from policy.model_probe import main
+
+    for bad in ("3", "12,x", "0,4"):
+        with pytest.raises(SystemExit) as exc:
+            main(["--model", "unused", "--design", "wnwwnw", "--mpc", "--mpc-iters", bad])
+        assert exc.value.code == 2
+        assert f"--mpc-iters {bad!r}: give two positive counts" in capsys.readouterr().err
