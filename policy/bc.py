@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from modules_hw.design import Design
-from policy.gnn import ModularGNN
+from policy.gnn import ModularGNN, gaussian_nll
 from policy.goals import DEFAULT_LIMITS, GoalLimits, velocity_to_displacement
 from policy.mbrl_config import BCConfig
 from policy.policy_net import PolicyLayout, noise_std, policy_forward
@@ -64,18 +64,6 @@ def bc_pairs(traj: TrajData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS)
     std = noise_std(traj.design, cfg.noise_rpy, cfg.noise_ang_vel, cfg.noise_joint_angle, cfg.noise_joint_vel)
     f = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
     return BCData(traj.design, f(inputs), f(np.clip(u, -1, 1)), f(np.clip(tau, -1, 1)), f(tau != 0), f(std))
-
-
-def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor, beta: float = 0.0) -> Tensor:
-    """Elementwise Gaussian negative log-likelihood (without the constant).
-
-    ``beta`` > 0 is the beta-NLL of Seitzer et al. (2022): each term times the
-    predicted variance to the power ``beta``, held constant in the gradient, so
-    that a target the network predicts badly cannot lose its mean's gradient
-    by raising its variance (beta 1: the mean's gradient is that of a squared error).
-    """
-    nll = 0.5 * (logvar + (target - mean).square() * torch.exp(-logvar))
-    return nll * torch.exp(beta * logvar.detach()) if beta else nll
 
 
 def _loss(out: tuple[Tensor, Tensor], layout: PolicyLayout, u: Tensor, tau: Tensor, mask: Tensor,

@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.lr_final_factor is not None:
         bc = replace(bc, lr_final_factor=args.lr_final_factor)
     if args.nll_beta is not None:
-        bc = replace(bc, nll_beta=args.nll_beta)  # BCConfig refuses values outside [0, 1]
+        bc = replace(bc, nll_beta=args.nll_beta)
     cfg = replace(cfg, bc=bc)
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)

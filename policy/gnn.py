@@ -28,7 +28,7 @@ from torch import Tensor, nn
 from modules_hw.catalog import Catalog
 from policy.graph import GraphBatch
 
-__all__ = ["GNNConfig", "ModularGNN", "TypeNet", "soft_clamp", "mlp", "Outputs", "loop_forward"]
+__all__ = ["GNNConfig", "ModularGNN", "TypeNet", "soft_clamp", "gaussian_nll", "mlp", "Outputs", "loop_forward"]
 
 Outputs = dict[str, tuple[Tensor, Tensor]]
 """Per module type: (mean [n_t, out_dim], log-variance [n_t, out_dim])."""
@@ -292,6 +292,18 @@ def soft_clamp(x: Tensor, lo: float, hi: float) -> Tensor:
     """Smoothly clamp to [lo, hi] (softplus on both sides, gradient never zero)."""
     x = hi - F.softplus(hi - x)
     return lo + F.softplus(x - lo)
+
+
+def gaussian_nll(mean: Tensor, logvar: Tensor, target: Tensor, beta: float = 0.0) -> Tensor:
+    """Elementwise Gaussian negative log-likelihood of the GNN's outputs (without the constant).
+
+    ``beta`` > 0 is the beta-NLL of Seitzer et al. (2022): each term times the
+    predicted variance to the power ``beta``, held constant in the gradient, so
+    that a target the network predicts badly cannot lose its mean's gradient
+    by raising its variance (beta 1: the mean's gradient is that of a squared error).
+    """
+    nll = 0.5 * (logvar + (target - mean).square() * torch.exp(-logvar))
+    return nll * torch.exp(beta * logvar.detach()) if beta else nll
 
 
 class TypeNet(nn.Module):

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from modules_hw.catalog import BASE_STATE_FIELDS, Catalog, ModuleType
+from policy.gnn import gaussian_nll
 from policy.graph import GraphBatch
 from policy.layouts import model_in_dims, model_out_dims
 
@@ -212,10 +213,7 @@ class DynamicsModel(nn.Module):
                 mu, logvar = pred[t]
                 target = (state_delta(mt, s_hat[t], states[t][k + 1]) - self._buf("out_mean", t)) / self._buf(
                     "out_std", t)
-                term = 0.5 * ((target - mu) ** 2 * torch.exp(-logvar) + logvar)
-                if nll_beta:
-                    term = term * torch.exp(nll_beta * logvar.detach())
-                nll = nll + term.sum()
+                nll = nll + gaussian_nll(mu, logvar, target, nll_beta).sum()
                 count += mu.numel()
                 nxt[t] = integrate(mt, s_hat[t], self.denormalise(t, mu))
             total = total + discount**k * nll / max(count, 1)

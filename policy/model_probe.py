@@ -135,10 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
     args = p.parse_args(argv)
     try:
-        iters = tuple(int(v) for v in args.mpc_iters.split(","))
-    except ValueError:
-        iters = ()
-    if len(iters) != 2 or min(iters) < 1:
+        first, later = (int(v) for v in args.mpc_iters.split(","))
+    except ValueError:  # not two integers
+        first = later = 0
+    if min(first, later) < 1:
         p.error(f"--mpc-iters {args.mpc_iters!r}: give two positive counts, e.g. 12,9")
     torch.set_num_threads(1)
     model, _ = load_checkpoint(args.model, kind="model")
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         row: dict[str, object] = asdict(res)
         mpc = ""
         if args.mpc:
-            mean, per_goal = mpc_score(model, design, iters, 40 // args.mpc_execute,  # type: ignore[arg-type]
+            mean, per_goal = mpc_score(model, design, (first, later), 40 // args.mpc_execute,
                                        execute=args.mpc_execute)
             row["mpc_metric"], row["mpc_per_goal"] = mean, per_goal
             mpc = f"  {mean:6.3f} (" + " ".join(f"{v:.2f}" for v in per_goal) + ")"
