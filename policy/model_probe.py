@@ -17,6 +17,15 @@ in PyBullet and recursively on the model's mean. Per body displacement
 - ``gain``: the least-squares factor ``model ~ gain x sim`` (1: the right
   size; 0: no response; below 1: under-predicted).
 
+With ``--data DIR`` it also replays recorded rollouts (``DIR/<design>.npz``,
+e.g. a run's ``data/random``): from a true state, the recorded actions are
+fed to the model for H steps, and the model's body displacement is compared
+with the recorded one, per horizon (:func:`rollout_response`). Beside it
+stands the same figure for "velocity persists" (the true velocity at the
+start, held): a model that only extrapolates velocities scores about that
+at one step and falls behind it over longer horizons, where the response
+to the actions has to carry the prediction.
+
 With ``--mpc`` it also scores the model as a teacher: MPC (box-DDP on the
 model, executed in PyBullet, the settings of the MBRL configs) on the six
 test goals from rest, with the velocity-matching metric per goal and their
@@ -25,6 +34,7 @@ mean (:func:`mpc_score`).
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --design llllll --mpc
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --mpc --mpc-execute 5 --mpc-iters 12,9
+    python -m policy.model_probe --model runs/cpu/iter1/model --design llllll --data runs/cpu/data/random
 """
 
 from __future__ import annotations
@@ -32,13 +42,19 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
+from modules_hw.catalog import BASE_STATE_FIELDS
 from modules_hw.design import Design
 
-__all__ = ["ActionResponse", "action_response", "response_figures", "mpc_score", "main"]
+if TYPE_CHECKING:
+    from policy.data import Rollouts
+
+__all__ = ["ActionResponse", "action_response", "response_figures", "HorizonResponse", "rollout_response",
+           "mpc_score", "main"]
 
 
 @dataclass(frozen=True)
@@ -98,6 +114,72 @@ def action_response(model: torch.nn.Module, design: Design, samples: int = 24, s
     return ActionResponse(design.label(), tup(r2), tup(gain), tup(rms), samples, steps)  # type: ignore[arg-type]
 
 
+_POSE = [BASE_STATE_FIELDS.index(f) for f in ("x", "y", "yaw")]
+_HELD = [BASE_STATE_FIELDS.index(f) for f in ("vx", "vy", "wz")]
+"""The body's world velocity and yaw rate: held, they give the displacement of "velocity persists"."""
+
+
+def _body_displacement(s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
+    """[N, 3] body x, y and yaw (wrapped) changes between flat states (the body's state comes first)."""
+    d = s1[:, _POSE] - s0[:, _POSE]
+    d[:, 2] = _wrap(d[:, 2])
+    return d
+
+
+@dataclass(frozen=True)
+class HorizonResponse:
+    """Model vs recorded body displacements over ``horizon`` steps of recorded actions."""
+
+    horizon: int
+    r2: tuple[float, float, float]
+    """Per x, y, yaw, as in :class:`ActionResponse`."""
+    gain: tuple[float, float, float]
+    persistence_r2: tuple[float, float, float]
+    """The same for holding the start's true velocity (world frame) for the whole horizon."""
+    persistence_gain: tuple[float, float, float]
+    sim_rms: tuple[float, float, float]
+    windows: int
+
+
+def rollout_response(model: torch.nn.Module, data: Rollouts, horizons: tuple[int, ...] = (1, 9, 40),
+                     starts: tuple[int, ...] = (10, 50), episodes: int = 60) -> list[HorizonResponse]:
+    """Replay recorded actions on the model from true states (module docstring), per horizon.
+
+    Windows start at each of ``starts`` in the first ``episodes`` rollouts
+    that stay valid (upright) to the window's end.
+    """
+    from policy.linearize import ModelDynamics
+
+    f = ModelDynamics(model, data.design)  # type: ignore[arg-type]
+    out = []
+    for horizon in horizons:
+        sim, mod, hold = [], [], []
+        for t0 in starts:
+            if t0 + horizon > data.actions.shape[1]:
+                continue
+            ok = np.nonzero(data.valid[:, t0 : t0 + horizon].all(1))[0][:episodes]
+            if ok.size == 0:
+                continue
+            s0 = data.states[ok, t0].astype(np.float64)
+            x = torch.as_tensor(data.states[ok, t0], dtype=torch.float32)
+            with torch.no_grad():
+                for k in range(horizon):
+                    x = f(x, torch.as_tensor(data.actions[ok, t0 + k], dtype=torch.float32))
+            xe, xs = x.double().numpy(), data.states[ok, t0 + horizon].astype(np.float64)
+            sim.append(_body_displacement(s0, xs))
+            mod.append(_body_displacement(s0, xe))
+            hold.append(s0[:, _HELD] * horizon * data.dt)
+        if not sim:
+            continue
+        s, m, h = np.concatenate(sim), np.concatenate(mod), np.concatenate(hold)
+        r2, gain, rms = response_figures(s, m)
+        pr2, pgain, _ = response_figures(s, h)
+        tup = lambda a: tuple(float(v) for v in a)  # noqa: E731
+        out.append(HorizonResponse(horizon, tup(r2), tup(gain), tup(pr2), tup(pgain), tup(rms),  # type: ignore[arg-type]
+                                   len(s)))
+    return out
+
+
 def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (10, 6), replans: int = 4,
               seed: int = 0, execute: int = 10) -> tuple[float, list[float]]:
     """The model as a teacher: velocity-matching metric of MPC on the six test goals (mean, per goal).
@@ -127,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--design", action="append", required=True, help="6-letter design name (repeatable)")
     p.add_argument("--samples", type=int, default=24)
     p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--data", help="replay the recorded rollouts DIR/<design>.npz on the model (module docstring)")
+    p.add_argument("--horizons", default="1,9,40", help="with --data: replay lengths in steps (default 1,9,40)")
     p.add_argument("--mpc", action="store_true", help="also score MPC on the model on the six test goals")
     p.add_argument("--mpc-execute", type=int, default=10, choices=(1, 2, 4, 5, 10, 20),
                    help="with --mpc: steps executed per solve (a run is always 40 steps; default 10, the paper's)")
@@ -140,6 +224,12 @@ def main(argv: list[str] | None = None) -> int:
         first = later = 0
     if min(first, later) < 1:
         p.error(f"--mpc-iters {args.mpc_iters!r}: give two positive counts, e.g. 12,9")
+    try:
+        horizons = tuple(int(v) for v in args.horizons.split(","))
+    except ValueError:
+        horizons = ()
+    if not horizons or min(horizons) < 1:
+        p.error(f"--horizons {args.horizons!r}: give positive step counts, e.g. 1,9,40")
     torch.set_num_threads(1)
     model, _ = load_checkpoint(args.model, kind="model")
     model.requires_grad_(False)
@@ -150,6 +240,13 @@ def main(argv: list[str] | None = None) -> int:
         design = Design.from_name(name)
         res = action_response(model, design, args.samples, args.steps)
         row: dict[str, object] = asdict(res)
+        if args.data:
+            from pathlib import Path
+
+            from policy.data import load_rollouts
+
+            replay = rollout_response(model, load_rollouts(Path(args.data), [name])[name], horizons)
+            row["replay"] = [asdict(r) for r in replay]
         mpc = ""
         if args.mpc:
             mean, per_goal = mpc_score(model, design, (first, later), 40 // args.mpc_execute,
@@ -161,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"{name:8s} " + " ".join(f"{v:7.3f}" for v in res.r2) + " "
                   + " ".join(f"{v:7.3f}" for v in res.gain) + mpc, flush=True)
+            for r in replay if args.data else []:
+                print(f"  replay H={r.horizon:<3d} ({r.windows} windows): gain x/y/yaw "
+                      + " / ".join(f"{v:.2f}" for v in r.gain) + ", R2 " + " / ".join(f"{v:.2f}" for v in r.r2)
+                      + "; velocity held: gain " + " / ".join(f"{v:.2f}" for v in r.persistence_gain)
+                      + ", R2 " + " / ".join(f"{v:.2f}" for v in r.persistence_r2), flush=True)
     return 0
 
 

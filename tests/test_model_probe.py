@@ -8,9 +8,10 @@ import torch
 
 from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
+from policy.data import Rollouts
 from policy.gnn import GNNConfig
 from policy.model import DynamicsModel
-from policy.model_probe import action_response, mpc_score, response_figures
+from policy.model_probe import action_response, mpc_score, response_figures, rollout_response
 from policy.train_model import build_core
 
 
@@ -60,3 +61,51 @@ def test_probe_refuses_a_malformed_mpc_iterations_pair(capsys: pytest.CaptureFix
             main(["--model", "unused", "--design", "wnwwnw", "--mpc", "--mpc-iters", bad])
         assert exc.value.code == 2
         assert f"--mpc-iters {bad!r}: give two positive counts" in capsys.readouterr().err
+
+
+def _drifting(design: Design, episodes: int = 5, steps: int = 20) -> Rollouts:
+    """Rollouts in which the body moves at a constant world velocity and yaw rate (legs still)."""
+    dt = 1.0 / 12.0
+    rng = np.random.default_rng(0)
+    width = sum(design.catalog[m.type].state_dim for m in design.modules)
+    states = np.zeros((episodes, steps + 1, width), np.float32)
+    t = np.arange(steps + 1)[None, :] * dt
+    v = rng.uniform(-0.3, 0.3, size=(episodes, 1, 3))  # vx, vy, yaw rate
+    states[..., 0], states[..., 1], states[..., 5] = v[..., 0] * t, v[..., 1] * t, v[..., 2] * t
+    states[..., 2] = 0.2
+    states[..., 6], states[..., 7], states[..., 11] = v[..., 0], v[..., 1], v[..., 2]
+    actions = np.zeros((episodes, steps, design.num_joints), np.float32)
+    return Rollouts(design, states, actions, np.ones((episodes, steps), bool), dt)
+
+
+def test_replay_scores_a_still_model_zero_and_held_velocity_exact() -> None:
+    """Constant-velocity data: holding the true velocity is exact, a model that predicts no change scores 0."""
+    design = Design.from_name("wnwwnw")
+    res = rollout_response(_still_model("wnwwnw"), _drifting(design), horizons=(1, 5, 40), starts=(0, 10))
+    assert [r.horizon for r in res] == [1, 5]  # 40 steps do not fit in 20-step rollouts
+    for r in res:
+        assert r.windows == 10  # 5 episodes x 2 starts
+        np.testing.assert_allclose(r.persistence_gain, 1.0, atol=1e-5)
+        np.testing.assert_allclose(r.persistence_r2, 1.0, atol=1e-5)
+        assert r.gain == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+        assert max(r.r2) <= 1e-6
+
+
+def test_replay_uses_only_windows_that_stay_upright() -> None:
+    design = Design.from_name("wnwwnw")
+    data = _drifting(design)
+    valid = data.valid.copy()
+    valid[0, 12] = False  # episode 0 flips at step 12: its window from 10 is dropped, the one from 0 of 5 steps kept
+    flipped = Rollouts(design, data.states, data.actions, valid, data.dt)
+    res = {r.horizon: r.windows for r in rollout_response(_still_model("wnwwnw"), flipped, (5,), (0, 10))}
+    assert res == {5: 9}
+
+
+def test_probe_refuses_malformed_horizons(capsys: pytest.CaptureFixture[str]) -> None:
+    from policy.model_probe import main
+
+    for bad in ("", "9,x", "0,9"):
+        with pytest.raises(SystemExit) as exc:
+            main(["--model", "unused", "--design", "wnwwnw", "--data", "unused", "--horizons", bad])
+        assert exc.value.code == 2
+        assert f"--horizons {bad!r}: give positive step counts" in capsys.readouterr().err
