@@ -26,6 +26,15 @@ start, held): a model that only extrapolates velocities scores about that
 at one step and falls behind it over longer horizons, where the response
 to the actions has to carry the prediction.
 
+With ``--gait`` (designs with legs) it drives a scripted alternating gait
+in PyBullet, forward and backward along x (:func:`gait_response`): each
+leg's first joint swings along the body, its second lifts the foot during
+the swing, legs that follow each other around the body half a cycle apart
+(an alternating tripod on a hexapod, a trot on four legs), joint angles held on their targets by a proportional velocity
+command. The recorded actions are then fed to the model from the same
+start. It answers whether the model knows walking: a hexapod walks about
+0.3 m/s this way.
+
 With ``--mpc`` it also scores the model as a teacher: MPC (box-DDP on the
 model, executed in PyBullet, the settings of the MBRL configs) on the six
 test goals from rest, with the velocity-matching metric per goal and their
@@ -35,12 +44,14 @@ mean (:func:`mpc_score`).
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --design llllll --mpc
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --mpc --mpc-execute 5 --mpc-iters 12,9
     python -m policy.model_probe --model runs/cpu/iter1/model --design llllll --data runs/cpu/data/random
+    python -m policy.model_probe --model runs/cpu/iter1/model --design llllll --gait
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
@@ -54,6 +65,7 @@ if TYPE_CHECKING:
     from policy.data import Rollouts
 
 __all__ = ["ActionResponse", "action_response", "response_figures", "HorizonResponse", "rollout_response",
+           "GaitResponse", "gait_actions", "gait_response",
            "mpc_score", "main"]
 
 
@@ -180,6 +192,92 @@ def rollout_response(model: torch.nn.Module, data: Rollouts, horizons: tuple[int
     return out
 
 
+@dataclass(frozen=True)
+class GaitResponse:
+    """Body displacement [x, y, yaw] under the scripted gait, forward and backward, in PyBullet and on the model."""
+
+    design: str
+    steps: int
+    sim: tuple[tuple[float, float, float], ...]
+    """Per direction (forward, backward)."""
+    model: tuple[tuple[float, float, float], ...]
+    gain_x: float
+    """Least-squares factor model ~ gain x sim of the x displacements."""
+
+
+GAIT_GAIN = 6.0
+"""Proportional gain [1/s] from joint-angle error to velocity command of the scripted gait."""
+
+
+def _is_leg(design: Design, node: object) -> bool:
+    """A module on a body port with at least two joints and no continuous one (not a wheel)."""
+    mtype = design.catalog[node.type]  # type: ignore[attr-defined]
+    return (len(mtype.joints) >= 2 and not any(j.continuous for j in mtype.joints)
+            and getattr(node, "port", None) is not None)
+
+
+def gait_actions(design: Design, state: np.ndarray, vmax: np.ndarray, t: float, direction: float = 1.0,
+                 amplitude: float = 0.4, period: float = 0.75) -> np.ndarray:
+    """The scripted gait's actions at time ``t`` [s] from the flat ``state`` (module docstring).
+
+    ``direction`` +1 walks toward the body's +x, -1 toward -x. Legs are the
+    modules with at least two joints and no continuous one (no wheel); all
+    other joints are commanded to stand still.
+    """
+    from sim_backend.env import state_slices
+
+    u = np.zeros(design.num_joints)
+    ports = design.catalog[design.root.type].ports
+    legs = sorted(int(m.port or 0) for m in design.modules if _is_leg(design, m))  # around the body, ports in angle order
+    joint = 0
+    for node, sl in zip(design.modules, state_slices(design), strict=True):
+        mtype = design.catalog[node.type]
+        n = len(mtype.joints)
+        if _is_leg(design, node):
+            assert node.port is not None
+            phase = 2 * math.pi * t / period + math.pi * (legs.index(node.port) % 2)
+            side = math.cos(ports[node.port - 1].yaw)  # sin of the port's angle around the body
+            q = state[sl][:n]
+            targets = [j.nominal for j in mtype.joints]
+            targets[0] += direction * amplitude * side * math.sin(phase)
+            targets[1] += -amplitude * max(0.0, math.cos(phase))
+            for i, target in enumerate(targets):
+                u[joint + i] = GAIT_GAIN * (target - q[i]) / vmax[joint + i]
+        joint += n
+    return np.clip(u, -1.0, 1.0)
+
+
+def gait_response(model: torch.nn.Module, design: Design, steps: int = 40) -> GaitResponse:
+    """Run the scripted gait both ways from rest in PyBullet, then its actions on the model."""
+    from policy.linearize import ModelDynamics
+    from sim_backend.env import ModularEnv
+
+    if not any(_is_leg(design, m) for m in design.modules):
+        raise ValueError(f"{design.label()} has no legs: the scripted gait needs at least one")
+    f = ModelDynamics(model, design)  # type: ignore[arg-type]
+    sim: list[tuple[float, float, float]] = []
+    mod: list[tuple[float, float, float]] = []
+    with ModularEnv(design) as env:
+        for direction in (1.0, -1.0):
+            env.reset(seed=0)
+            x0 = np.asarray(env.flat_state(), float)
+            actions = []
+            for k in range(steps):
+                actions.append(gait_actions(design, np.asarray(env.flat_state(), float), env.vmax, (k + 1) * env.dt,
+                                            direction))
+                env.step(actions[-1])
+            xm = torch.as_tensor(x0, dtype=torch.float32)[None]
+            with torch.no_grad():
+                for u in actions:
+                    xm = f(xm, torch.as_tensor(u, dtype=torch.float32)[None])
+            s1 = np.asarray(env.flat_state(), float)[None]
+            for out, s_end in ((sim, s1), (mod, xm.double().numpy())):
+                dx, dy, dyaw = (float(v) for v in _body_displacement(x0[None], s_end)[0])
+                out.append((dx, dy, dyaw))
+    sx, mx = np.array([s[0] for s in sim]), np.array([m[0] for m in mod])
+    return GaitResponse(design.label(), steps, tuple(sim), tuple(mod), float((sx * mx).sum() / (sx**2).sum()))
+
+
 def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (10, 6), replans: int = 4,
               seed: int = 0, execute: int = 10) -> tuple[float, list[float]]:
     """The model as a teacher: velocity-matching metric of MPC on the six test goals (mean, per goal).
@@ -211,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--data", help="replay the recorded rollouts DIR/<design>.npz on the model (module docstring)")
     p.add_argument("--horizons", default="1,9,40", help="with --data: replay lengths in steps (default 1,9,40)")
+    p.add_argument("--gait", action="store_true", help="drive the scripted gait in PyBullet and on the model")
     p.add_argument("--mpc", action="store_true", help="also score MPC on the model on the six test goals")
     p.add_argument("--mpc-execute", type=int, default=10, choices=(1, 2, 4, 5, 10, 20),
                    help="with --mpc: steps executed per solve (a run is always 40 steps; default 10, the paper's)")
@@ -247,6 +346,9 @@ def main(argv: list[str] | None = None) -> int:
 
             replay = rollout_response(model, load_rollouts(Path(args.data), [name])[name], horizons)
             row["replay"] = [asdict(r) for r in replay]
+        if args.gait:
+            gait = gait_response(model, design)
+            row["gait"] = asdict(gait)
         mpc = ""
         if args.mpc:
             mean, per_goal = mpc_score(model, design, (first, later), 40 // args.mpc_execute,
@@ -258,6 +360,10 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"{name:8s} " + " ".join(f"{v:7.3f}" for v in res.r2) + " "
                   + " ".join(f"{v:7.3f}" for v in res.gain) + mpc, flush=True)
+            if args.gait:
+                print(f"  gait, {gait.steps} steps forward / backward: x {gait.sim[0][0]:+.3f} / {gait.sim[1][0]:+.3f} m "
+                      f"in PyBullet, {gait.model[0][0]:+.3f} / {gait.model[1][0]:+.3f} m on the model "
+                      f"(gain {gait.gain_x:.2f})", flush=True)
             for r in replay if args.data else []:
                 print(f"  replay H={r.horizon:<3d} ({r.windows} windows): gain x/y/yaw "
                       + " / ".join(f"{v:.2f}" for v in r.gain) + ", R2 " + " / ".join(f"{v:.2f}" for v in r.r2)

@@ -11,7 +11,7 @@ from modules_hw.design import Design
 from policy.data import Rollouts
 from policy.gnn import GNNConfig
 from policy.model import DynamicsModel
-from policy.model_probe import action_response, mpc_score, response_figures, rollout_response
+from policy.model_probe import action_response, gait_response, mpc_score, response_figures, rollout_response
 from policy.train_model import build_core
 
 
@@ -109,3 +109,17 @@ def test_probe_refuses_malformed_horizons(capsys: pytest.CaptureFixture[str]) ->
             main(["--model", "unused", "--design", "wnwwnw", "--data", "unused", "--horizons", bad])
         assert exc.value.code == 2
         assert f"--horizons {bad!r}: give positive step counts" in capsys.readouterr().err
+
+
+def test_the_scripted_gait_walks_the_hexapod_both_ways_and_a_still_model_does_not_follow() -> None:
+    res = gait_response(_still_model("llllll"), Design.from_name("llllll"), steps=24)
+    forward, backward = res.sim
+    assert forward[0] > 0.3 and backward[0] < -0.3, res.sim  # about 0.3 m/s in PyBullet
+    assert abs(forward[1]) < 0.5 * forward[0] and abs(backward[1]) < 0.5 * -backward[0]  # mostly along x
+    np.testing.assert_allclose(res.model, 0.0, atol=1e-6)  # float32 round trips only
+    assert res.gain_x == pytest.approx(0.0, abs=1e-6)
+
+
+def test_the_gait_refuses_a_design_without_legs() -> None:
+    with pytest.raises(ValueError, match="wnwwnw has no legs"):
+        gait_response(_still_model("wnwwnw"), Design.from_name("wnwwnw"))
