@@ -346,9 +346,11 @@ def main(argv: list[str] | None = None) -> int:
 
             replay = rollout_response(model, load_rollouts(Path(args.data), [name])[name], horizons)
             row["replay"] = [asdict(r) for r in replay]
-        if args.gait:
+        gait = None
+        if args.gait and any(_is_leg(design, m) for m in design.modules):
             gait = gait_response(model, design)
-            row["gait"] = asdict(gait)
+        if args.gait:
+            row["gait"] = None if gait is None else asdict(gait)
         mpc = ""
         if args.mpc:
             mean, per_goal = mpc_score(model, design, (first, later), 40 // args.mpc_execute,
@@ -360,7 +362,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"{name:8s} " + " ".join(f"{v:7.3f}" for v in res.r2) + " "
                   + " ".join(f"{v:7.3f}" for v in res.gain) + mpc, flush=True)
-            if args.gait:
+            if args.gait and gait is None:
+                print("  gait: none (no legs)", flush=True)
+            elif gait is not None:
                 print(f"  gait, {gait.steps} steps forward / backward: x {gait.sim[0][0]:+.3f} / {gait.sim[1][0]:+.3f} m "
                       f"in PyBullet, {gait.model[0][0]:+.3f} / {gait.model[1][0]:+.3f} m on the model "
                       f"(gain {gait.gain_x:.2f})", flush=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -29,8 +31,11 @@ def test_figures_of_known_displacements() -> None:
     np.testing.assert_allclose(r2, -3.0)
 
 
+_TINY = GNNConfig(hidden=16, internal=8, message=4, lstm_hidden=4)
+
+
 def _still_model(name: str) -> DynamicsModel:
-    core = build_core("gnn", DEFAULT_CATALOG, [name], GNNConfig(hidden=16, internal=8, message=4, lstm_hidden=4))
+    core = build_core("gnn", DEFAULT_CATALOG, [name], _TINY)
     with torch.no_grad():
         for pname, p in core.named_parameters():
             if ".out." in pname:
@@ -123,3 +128,14 @@ def test_the_scripted_gait_walks_the_hexapod_both_ways_and_a_still_model_does_no
 def test_the_gait_refuses_a_design_without_legs() -> None:
     with pytest.raises(ValueError, match="wnwwnw has no legs"):
         gait_response(_still_model("wnwwnw"), Design.from_name("wnwwnw"))
+
+
+def test_probe_cli_reports_no_gait_for_a_design_without_legs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from policy.checkpoint import make_manifest, save_checkpoint
+    from policy.model_probe import main
+
+    model = _still_model("wnwwnw")
+    save_checkpoint(tmp_path / "m", model, make_manifest("model", "gnn", DEFAULT_CATALOG, _TINY,
+                                                         designs=["wnwwnw"]))
+    assert main(["--model", str(tmp_path / "m"), "--design", "wnwwnw", "--gait", "--samples", "2", "--steps", "2"]) == 0
+    assert "gait: none (no legs)" in capsys.readouterr().out
