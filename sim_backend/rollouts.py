@@ -5,7 +5,14 @@ natural cubic spline between them, clipped to [-1, 1]. ``knot_every`` may
 list several spacings, cycled over the rollout index (e.g. ``(10, 10, 3)``:
 every third rollout has knots every 3 steps); faster actions decorrelate a
 step's action from the velocities already in the state, which the model
-needs to learn what an action does from rest (docs/model_learning.md). Each design gets
+needs to learn what an action does from rest (docs/model_learning.md).
+``actions="periodic"`` draws another family instead (not the paper's):
+one frequency per rollout in [0.5, 1.5] Hz, and per joint a sine of that
+frequency with its own amplitude in [0.3, 1] and phase. Every joint then
+cycles in step with the others, which walks a legged design somewhere in
+most rollouts and rarely flips it (a hexapod: 97 % of steps upright against
+71 % under the splines, twice the net displacement; docs/model_learning.md,
+"Does the model know walking?"). Each design gets
 ``rollouts_per_joint x num_joints`` rollouts of T = 100 steps, run in
 worker processes (each keeps its envs between tasks). Every rollout has
 its own seed derived from (seed, design, rollout index), so the data do not
@@ -60,6 +67,8 @@ __all__ = [
     "RolloutFormatError",
     "Rollouts",
     "smooth_random_actions",
+    "periodic_random_actions",
+    "ACTION_FAMILIES",
     "rollout",
     "collect",
     "load_rollouts",
@@ -69,6 +78,8 @@ __all__ = [
 FORMAT = "robotd-rollouts"
 FORMAT_VERSION = 1
 CHUNK = 10
+ACTION_FAMILIES = ("spline", "periodic")
+"""The random action families :func:`collect` draws from (module docstring)."""
 """Most rollouts per worker task (fewer for small designs, so work spreads evenly)."""
 
 
@@ -84,6 +95,18 @@ def smooth_random_actions(
     knots = rng.normal(0.0, std, size=(n_knots, num_joints))
     t = np.arange(T) / knot_every
     return np.clip(_natural_spline(knots, t), -1.0, 1.0)
+
+
+def periodic_random_actions(
+    rng: np.random.Generator, num_joints: int, T: int = 100, dt: float = 1.0 / 12.0,
+    frequency: tuple[float, float] = (0.5, 1.5), amplitude: tuple[float, float] = (0.3, 1.0),
+) -> np.ndarray:
+    """[T, num_joints] actions ``a_j sin(2 pi f t + phi_j)``: one frequency f [Hz] per call, per joint a_j and phi_j."""
+    f = rng.uniform(*frequency)
+    a = rng.uniform(*amplitude, size=num_joints)
+    phase = rng.uniform(0.0, 2.0 * np.pi, size=num_joints)
+    t = np.arange(T)[:, None] * dt
+    return np.asarray(np.clip(a * np.sin(2.0 * np.pi * f * t + phase), -1.0, 1.0))
 
 
 def _natural_spline(y: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -103,11 +126,22 @@ def _rollout_rng(seed: int, label: str, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(label.encode()), index]))
 
 
-def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100, knot_every: int = 10
+def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100, knot_every: int = 10, actions: str = "spline"
             ) -> tuple[np.ndarray, ...]:
-    """One random rollout: (states [T+1, S], actions [T, A], torques [T, A], valid [T])."""
+    """One random rollout: (states [T+1, S], actions [T, A], torques [T, A], valid [T]).
+
+    ``actions``: the family, "spline" (knots every ``knot_every`` steps) or "periodic".
+    """
     env.reset(seed=int(rng.integers(2**31)))
-    actions = smooth_random_actions(rng, env.num_joints, T, knot_every)
+    if actions == "periodic":
+        u = periodic_random_actions(rng, env.num_joints, T, env.dt)
+    else:
+        u = smooth_random_actions(rng, env.num_joints, T, knot_every)
+    return _run(env, u)
+
+
+def _run(env: ModularEnv, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+    T = len(actions)
     states = np.empty((T + 1, env.state_dim))
     torques = np.zeros((T, env.num_joints))
     valid = np.zeros(T, dtype=bool)
@@ -140,6 +174,7 @@ class _Task:
     T: int
     start_noise: bool
     knot_every: tuple[int, ...] = (10,)
+    actions: str = "spline"
 
 
 def _run_task(task: _Task) -> tuple[_Task, tuple[np.ndarray, ...]]:
@@ -150,7 +185,7 @@ def _run_task(task: _Task) -> tuple[_Task, tuple[np.ndarray, ...]]:
             _ENVS.pop(next(iter(_ENVS))).close()
         env = _ENVS[key] = ModularEnv(Design.from_json(task.design_json), start_noise=task.start_noise)
     knots = task.knot_every
-    parts = [rollout(env, _rollout_rng(task.seed, task.label, i), task.T, knots[i % len(knots)])
+    parts = [rollout(env, _rollout_rng(task.seed, task.label, i), task.T, knots[i % len(knots)], task.actions)
              for i in range(task.start, task.stop)]
     arrays = tuple(np.stack([p[k] for p in parts]) for k in range(4))
     return task, tuple(a if a.dtype == bool else a.astype(np.float32) for a in arrays)
@@ -179,11 +214,13 @@ def collect(
     show_progress: bool = True,
     start_noise: bool = True,
     knot_every: int | Sequence[int] = 10,
+    actions: str = "spline",
 ) -> list[Path]:
     """Collect ``rollouts_per_joint x num_joints`` random rollouts per design; return the files written.
 
     ``knot_every``: spline knot spacing in control steps, or several cycled over
-    the rollout index (module docstring).
+    the rollout index (module docstring). ``actions``: the action family, one of
+    :data:`ACTION_FAMILIES` (``knot_every`` applies to "spline" only).
 
     A design whose file in ``out_dir`` was collected with the same settings
     (the meta: seed, T, start noise, knot spacing, catalog, simulator) keeps
@@ -203,12 +240,14 @@ def collect(
     knots = (knot_every,) if isinstance(knot_every, int) else tuple(knot_every)
     if not knots or min(knots) < 1:
         raise ValueError(f"knot_every must be positive control-step counts, got {knot_every!r}")
+    if actions not in ACTION_FAMILIES:
+        raise ValueError(f"unknown action family {actions!r}; choose one of {', '.join(ACTION_FAMILIES)}")
     nproc = workers or os.cpu_count() or 1
     pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints,
-                                     _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots)))
+                                     _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots, actions)))
                for d in ds}
     tasks = [
-        _Task(d.to_json(), d.label(), s, min(s + chunk, p.n), seed, T, start_noise, knots)
+        _Task(d.to_json(), d.label(), s, min(s + chunk, p.n), seed, T, start_noise, knots, actions)
         for d in ds
         for p in [pending[d.to_json()]]
         for chunk in [max(1, min(CHUNK, (p.n - p.filled) // (4 * nproc)))]
@@ -222,7 +261,7 @@ def collect(
             bar.update(task.stop - task.start)
             if done:
                 p = pending.pop(task.design_json)
-                written.append(p.save(design_file(out, p.design), _meta(p.design, seed, T, start_noise, knots)))
+                written.append(p.save(design_file(out, p.design), _meta(p.design, seed, T, start_noise, knots, actions)))
                 bar.set_postfix_str(p.design.label()[:20])
     return written
 
@@ -292,7 +331,10 @@ class _Pending:
         return path
 
 
-def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int, ...] = (10,)) -> dict[str, Any]:
+def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int, ...] = (10,),
+          actions: str = "spline") -> dict[str, Any]:
+    """A file's meta; "actions" is recorded only for a family other than the paper's splines (older files
+    have none and stay valid)."""
     slices, cfg = state_slices(design), SimConfig()
     joints = [j for m in design.modules for j in design.catalog[m.type].joints]
     return {
@@ -314,6 +356,7 @@ def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int
         "knot_every": list(knots),
         "catalog": design.catalog.to_json(),
         "sim": asdict(SimConfig()),
+        **({"actions": actions} if actions != "spline" else {}),
     }
 
 

@@ -17,6 +17,7 @@ from sim_backend.rollouts import (
     RolloutFormatError,
     collect,
     load_rollouts,
+    periodic_random_actions,
     smooth_random_actions,
 )
 
@@ -126,6 +127,11 @@ def test_cli_collect_writes_and_summarises(tmp_path: Path) -> None:
                           timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert load_rollouts(fast / "wnwwnw.npz").meta["knot_every"] == [10, 2]
+    sines = tmp_path / "sines"
+    proc = subprocess.run([*cmd[:-1], str(sines), "--actions", "periodic"], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert load_rollouts(sines / "wnwwnw.npz").meta["actions"] == "periodic"
 
 
 def test_knot_spacings_cycle_over_rollouts_and_are_recorded(tmp_path: Path) -> None:
@@ -139,3 +145,31 @@ def test_knot_spacings_cycle_over_rollouts_and_are_recorded(tmp_path: Path) -> N
     np.testing.assert_array_equal(load_rollouts(plain).actions[0], data.actions[0])  # index 0: same seed, same knots
     with pytest.raises(ValueError, match="knot_every"):
         collect(["wnwwnw"], 1, tmp_path / "bad", workers=1, T=30, show_progress=False, knot_every=(0,))
+
+
+def test_periodic_actions_share_one_frequency_and_stay_in_bounds() -> None:
+    dt = 1.0 / 12.0
+    u = periodic_random_actions(np.random.default_rng(5), 6, T=240, dt=dt)
+    assert u.shape == (240, 6) and np.abs(u).max() <= 1.0
+    spectrum = np.abs(np.fft.rfft(u, axis=0))
+    peaks = spectrum[1:].argmax(axis=0) + 1  # every joint peaks at the one frequency of the call
+    assert len(set(peaks.tolist())) == 1
+    freq = peaks[0] / (240 * dt)
+    assert 0.5 - 1 / 20 <= freq <= 1.5 + 1 / 20  # within a bin of [0.5, 1.5] Hz
+    assert np.std(u, axis=0).min() > 0.3 / np.sqrt(2) * 0.9  # amplitudes of at least 0.3
+    assert not np.allclose(u[:, 0] / np.abs(u[:, 0]).max(), u[:, 1] / np.abs(u[:, 1]).max())  # own phases
+
+
+def test_periodic_collection_is_recorded_and_kept_apart_from_the_splines(tmp_path: Path, caplog: Any) -> None:
+    kw: dict[str, Any] = {"workers": 1, "seed": 3, "T": 24, "show_progress": False}
+    (spline,) = collect(["llllll"], 1, tmp_path, **kw)
+    assert "actions" not in load_rollouts(spline).meta  # files of the paper's family keep their old meta
+    with caplog.at_level("WARNING", logger="sim_backend.rollouts"):
+        (periodic,) = collect(["llllll"], 1, tmp_path, **kw, actions="periodic")
+    assert "other settings (actions)" in caplog.text  # the same directory: collected afresh, not mixed
+    data = load_rollouts(periodic)
+    assert data.meta["actions"] == "periodic"
+    spectrum = np.abs(np.fft.rfft(data.actions[0], axis=0))
+    assert len(set((spectrum[1:].argmax(axis=0) + 1).tolist())) <= 2  # one frequency (a short window: +-1 bin)
+    with pytest.raises(ValueError, match="unknown action family 'sines'"):
+        collect(["llllll"], 1, tmp_path / "bad", **kw, actions="sines")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-HELP = "collect smooth random-action rollouts in simulation (one <design>.npz per design)"
+HELP = "collect random-action rollouts in simulation (one <design>.npz per design)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,6 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=100, help="control steps per rollout (default 100)")
     p.add_argument("--knot-every", default="10",
                    help="spline knot spacing in steps, or a comma list cycled over rollouts, e.g. 10,10,3 (default 10)")
+    p.add_argument("--actions", choices=("spline", "periodic"), default="spline",
+                   help="random action family: the paper's smooth splines (default) or per-joint sines of one "
+                        "frequency per rollout (see sim_backend/rollouts.py)")
     p.add_argument("--no-start-noise", action="store_true", help="start every rollout from the nominal pose")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output directory")
@@ -45,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     files = collect(
         names, args.rollouts_per_joint, args.out, workers=args.workers, seed=args.seed, T=args.steps,
         show_progress=not args.quiet, start_noise=not args.no_start_noise,
-        knot_every=knots,
+        knot_every=knots, actions=args.actions,
     )
     elapsed = time.monotonic() - start
     total = 0
