@@ -115,7 +115,13 @@ class Loop:
         files = collect(self.names, c.rollouts_per_joint, self.run.path / "data" / "random",
                         workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
                         show_progress=self.progress, knot_every=c.knot_every)
-        n = sum(c.rollouts_per_joint * Design.from_name(d).num_joints for d in self.names)
+        per_joint = c.rollouts_per_joint
+        if c.periodic_per_joint:
+            files += collect(self.names, c.periodic_per_joint, self.run.path / "data" / "periodic",
+                             workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
+                             show_progress=self.progress, actions="periodic")
+            per_joint += c.periodic_per_joint
+        n = sum(per_joint * Design.from_name(d).num_joints for d in self.names)
         return {"files": len(files), "rollouts": n, "steps": n * c.steps}
 
     def model(self, i: int) -> dict[str, Any]:

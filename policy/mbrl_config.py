@@ -49,8 +49,14 @@ class CollectConfig:
     """Worker processes (0: all cores)."""
     knot_every: tuple[int, ...] = (10,)
     """Spline knot spacings [control steps], cycled over rollouts (the paper: 10 only)."""
+    periodic_per_joint: int = 0
+    """Extra rollouts per joint with periodic random actions (``sim_backend.rollouts``; not the paper's: 0,
+    off), in ``RUN/data/periodic``; model fits train on them beside the splines, validation stays on splines."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.periodic_per_joint, bool) or not isinstance(self.periodic_per_joint, int) \
+                or self.periodic_per_joint < 0:
+            raise TrainConfigError(f"collect.periodic_per_joint must be an integer >= 0, got {self.periodic_per_joint!r}")
         if not self.knot_every or any(not isinstance(k, int) or isinstance(k, bool) or k < 1
                                       for k in self.knot_every):
             raise TrainConfigError(f"collect.knot_every must be positive integers, got {self.knot_every!r}")

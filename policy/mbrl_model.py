@@ -1,7 +1,9 @@
 """The model stage of the MBRL loop: fit on random data, refit on everything so far.
 
-The first fit follows the paper's schedule (curricula on sequence length
-and designs per step). A refit continues the previous model at a lower
+Training data: the random rollouts less the held-out tenth (with
+``collect.periodic_per_joint``, the periodic ones of ``data/periodic`` too)
+and every earlier iteration's TrajOpt runs. The first fit follows the
+paper's schedule (curricula on sequence length and designs per step). A refit continues the previous model at a lower
 learning rate with the full sequence length and all designs per step, and
 draws ``new_data_fraction`` of every design's windows from the newest
 TrajOpt data. Validation always uses the same held-out random rollouts, so
@@ -130,11 +132,14 @@ def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, 
     """Fit (``previous`` None) or refit the model; save it as a checkpoint at ``out``; return figures."""
     names = list(cfg.designs)
     random = load_rollouts(random_dir, names)
+    periodic = (load_rollouts(random_dir.parent / "periodic", names) if cfg.collect.periodic_per_joint
+                else {})
     train, val = {}, {}
     for n in names:
         tr, va = random[n].split(0.1, seed=cfg.seed)
+        extra = [periodic[n]] if n in periodic else []
         traj = [as_rollouts(e[n]) for e in earlier]
-        train[n] = merge_rollouts([tr, *traj]) if traj else tr
+        train[n] = merge_rollouts([tr, *extra, *traj]) if extra or traj else tr
         val[n] = va
     refit = previous is not None
     tcfg = _train_config(cfg, refit, len(names), seed)

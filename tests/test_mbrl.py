@@ -198,6 +198,9 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text("[collect]\nknot_every = [10, 0]\n")
     with pytest.raises(TrainConfigError, match="knot_every"):
         load_config(bad)
+    bad.write_text("[collect]\nperiodic_per_joint = -1\n")
+    with pytest.raises(TrainConfigError, match=r"collect\.periodic_per_joint must be an integer >= 0, got -1"):
+        load_config(bad)
     bad.write_text("[model]\nnll_beta = 1.5\n")
     with pytest.raises(TrainConfigError, match=r"model\.nll_beta must lie in \[0, 1\], got 1\.5"):
         load_config(bad)
@@ -272,3 +275,28 @@ def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeyp
     assert wa.keys() == wb.keys()
     for k in wa:
         assert torch.allclose(wa[k], wb[k], atol=1e-6), k
+
+
+def test_model_fit_trains_on_the_periodic_rollouts_too_and_validates_on_the_splines(tmp_path: Path) -> None:
+    import torch
+
+    from policy import mbrl_model
+    from policy.data import save_rollouts, synthetic_rollouts
+
+    torch.set_num_threads(1)
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY.replace("workers = 1\n", "workers = 1\nperiodic_per_joint = 1\n", 1)
+                      .replace("first_steps = 40", "first_steps = 2"))
+    cfg = load_config(config)
+    assert cfg.collect.periodic_per_joint == 1
+    for kind, episodes in (("random", 10), ("periodic", 7)):
+        (tmp_path / kind).mkdir()
+        for i, name in enumerate(cfg.designs):
+            save_rollouts(tmp_path / kind / f"{name}.npz",
+                          synthetic_rollouts(Design.from_name(name), episodes, 12, seed=i + 10 * episodes))
+    with_periodic = mbrl_model.fit_model(cfg, tmp_path / "random", [], None, tmp_path / "a", seed=0, progress=False)
+    assert with_periodic["model_train_episodes"] == len(cfg.designs) * (9 + 7)  # 9 of 10 splines, all periodic
+    off = replace(cfg, collect=replace(cfg.collect, periodic_per_joint=0))
+    without = mbrl_model.fit_model(off, tmp_path / "random", [], None, tmp_path / "b", seed=0, progress=False)
+    assert without["model_train_episodes"] == len(cfg.designs) * 9
+    assert with_periodic["model_val_baseline"] == without["model_val_baseline"]  # the same held-out splines
