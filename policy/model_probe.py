@@ -119,8 +119,8 @@ def action_response(model: torch.nn.Module, design: Design, samples: int = 24, s
                     env.step(u)
                     xm = f(xm, ut)
             xs, xe = np.asarray(env.flat_state(), float), xm[0].double().numpy()
-            sim_d[k] = [xs[0] - x0[0], xs[1] - x0[1], _wrap(xs[5] - x0[5])]
-            mod_d[k] = [xe[0] - x0[0], xe[1] - x0[1], _wrap(xe[5] - x0[5])]
+            sim_d[k] = _body_displacement(x0[None], xs[None])[0]
+            mod_d[k] = _body_displacement(x0[None], xe[None])[0]
     r2, gain, rms = response_figures(sim_d, mod_d)
     tup = lambda a: tuple(float(v) for v in a)  # noqa: E731
     return ActionResponse(design.label(), tup(r2), tup(gain), tup(rms), samples, steps)  # type: ignore[arg-type]
