@@ -115,16 +115,23 @@ class Loop:
         files = collect(self.names, c.rollouts_per_joint, self.run.path / "data" / "random",
                         workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
                         show_progress=self.progress, knot_every=c.knot_every)
-        per_joint = c.rollouts_per_joint
-        if c.periodic_per_joint:
-            files += collect(self.names, c.periodic_per_joint, self.run.path / "data" / "periodic",
-                             workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
-                             show_progress=self.progress, actions="periodic")
-            per_joint += c.periodic_per_joint
-        n = sum(per_joint * Design.from_name(d).num_joints for d in self.names)
+        files += self._periodic()
+        n = sum((c.rollouts_per_joint + c.periodic_per_joint) * Design.from_name(d).num_joints for d in self.names)
         return {"files": len(files), "rollouts": n, "steps": n * c.steps}
 
+    def _periodic(self) -> list[Path]:
+        """Collect the periodic rollouts of ``collect.periodic_per_joint`` (only what ``data/periodic`` lacks)."""
+        c = self.cfg.collect
+        if not c.periodic_per_joint:
+            return []
+        from sim_backend.rollouts import collect
+
+        return collect(self.names, c.periodic_per_joint, self.run.path / "data" / "periodic",
+                       workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
+                       show_progress=self.progress, actions="periodic")
+
     def model(self, i: int) -> dict[str, Any]:
+        self._periodic()  # a no-op once collected; an extension that adds them collects them here
         earlier = [{n: load_trajdata(self.traj_path(k, n)) for n in self.names} for k in range(1, i)]
         previous = self.model_path(i - 1) if i > 1 else None
         return fit_model(self.cfg, self.run.path / "data" / "random", earlier, previous, self.model_path(i),
@@ -307,8 +314,9 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
 
 
 EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_seconds", "model.refit_lr_factor",
-                     "model.new_data_fraction")
-"""Settings an extension may change: they govern only the model refits of the iterations to come."""
+                     "model.new_data_fraction", "collect.periodic_per_joint")
+"""Settings an extension may change: they govern only the model refits of the iterations to come (periodic
+rollouts missing from ``RUN/data/periodic`` are collected before the next model stage)."""
 
 
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:

@@ -267,6 +267,8 @@ def collect(
 
 
 def _results(tasks: list[_Task], workers: int) -> Iterator[tuple[_Task, tuple[np.ndarray, ...]]]:
+    if not tasks:  # everything already on disk: no worker to start
+        return
     if workers <= 1:
         try:
             yield from map(_run_task, tasks)

@@ -19,6 +19,7 @@ from modules_hw.design import Design
 from policy.mbrl import run_from_config
 from policy.mbrl_config import TrainConfigError, config_to_dict, load_config
 from policy.runtime import PolicyRunner
+from sim_backend.rollouts import load_rollouts
 
 TINY = """
 designs = ["wnwwnw", "lnllnl"]
@@ -100,16 +101,26 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert first_final["summary"]["best_iteration"] == 1 and not (run / "stages" / "model_2.json").exists()
 
     # the finished run goes on for a second iteration when its config asks for one more, here with
-    # the beta-NLL loss for the refit (a setting an extension may change)
-    config.write_text(TINY.replace("val_windows = 20", "val_windows = 20\nnll_beta = 1.0"))
+    # the beta-NLL loss for the refit and periodic rollouts beside the splines (settings an extension may change)
+    config.write_text(TINY.replace("val_windows = 20", "val_windows = 20\nnll_beta = 1.0")
+                      .replace("workers = 1\n", "workers = 1\nperiodic_per_joint = 1\n", 1))
+    assert not (run / "data" / "periodic").exists()
     third = _train(config, run)
     out, _ = third.communicate(timeout=240)
     assert third.returncode == 0, out
     log = (run / "train.log").read_text()
     assert "extending the run from 1 to 2 iterations" in log
-    assert "from iteration 2 on: model.nll_beta 0.0 -> 1.0" in log
+    assert "from iteration 2 on: collect.periodic_per_joint 0 -> 1, model.nll_beta 0.0 -> 1.0" in log
     changes = json.loads((run / "config_changes.json").read_text())
-    assert changes == [{"from_iteration": 2, "changes": {"model.nll_beta": [0.0, 1.0]}}]
+    assert changes == [{"from_iteration": 2, "changes": {"collect.periodic_per_joint": [0, 1],
+                                                         "model.nll_beta": [0.0, 1.0]}}]
+    periodic = {n: load_rollouts(run / "data" / "periodic" / f"{n}.npz") for n in ("wnwwnw", "lnllnl")}
+    assert {n: (len(r), r.meta["actions"]) for n, r in periodic.items()} == {"wnwwnw": (8, "periodic"),
+                                                                            "lnllnl": (12, "periodic")}
+    model_2 = json.loads((run / "stages" / "model_2.json").read_text())["summary"]
+    model_1 = json.loads((run / "stages" / "model_1.json").read_text())["summary"]
+    # the refit trains on the splines, the first iteration's MPC runs and now the 20 periodic rollouts
+    assert model_2["model_train_episodes"] == model_1["model_train_episodes"] + 3 * 2 + 20
     trained = lambda i: json.loads((run / f"iter{i}" / "model" / "manifest.json").read_text())["train"]  # noqa: E731
     assert trained(1)["nll_beta"] == 0.0 and trained(2)["nll_beta"] == 1.0
     for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "bc_2", "eval_2", "final"):
@@ -166,6 +177,8 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
         check_resume(stored, beta, tmp_path)  # not an extension
     assert check_resume(stored, {**beta, "iterations": 3}, tmp_path) == (
         2, ["model.nll_beta", "model.refit_max_seconds"])
+    periodic = {**stored, "iterations": 3, "collect": {**stored["collect"], "periodic_per_joint": 4}}
+    assert check_resume(stored, periodic, tmp_path) == (2, ["collect.periodic_per_joint"])
     with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
         check_resume(stored, {**stored, "iterations": 3, "model": {**stored["model"], "hidden": 8}}, tmp_path)
     # the command refuses before touching the run directory
