@@ -241,6 +241,9 @@ def test_shipped_configs_load() -> None:
     assert extend == replace(data, iterations=5, model=replace(data.model, **refits))
     beta = load_config(root / "cpu_beta.toml")
     assert beta == replace(data, iterations=2, model=replace(data.model, first_max_seconds=2400.0, **refits))
+    # the shipped policy's: cpu_beta.toml with three iterations and periodic rollouts, nothing else
+    periodic = load_config(root / "cpu_beta_periodic.toml")
+    assert periodic == replace(beta, iterations=3, collect=replace(beta.collect, periodic_per_joint=8))
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
