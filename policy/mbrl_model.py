@@ -1,12 +1,13 @@
 """The model stage of the MBRL loop: fit on random data, refit on everything so far.
 
 Training data: the random rollouts less the held-out tenth (with
-``collect.periodic_per_joint``, the periodic ones of ``data/periodic`` too)
-and every earlier iteration's TrajOpt runs. The first fit follows the
-paper's schedule (curricula on sequence length and designs per step). A refit continues the previous model at a lower
-learning rate with the full sequence length and all designs per step, and
-draws ``new_data_fraction`` of every design's windows from the newest
-TrajOpt data. Validation always uses the same held-out random rollouts, so
+``collect.periodic_per_joint``, the periodic ones of ``data/periodic`` beside
+``data/random`` too) and every earlier iteration's TrajOpt runs. The first
+fit follows the paper's schedule (curricula on sequence length and designs
+per step). A refit continues the previous model at a lower learning rate
+with the full sequence length and all designs per step, and draws
+``new_data_fraction`` of every design's windows from the newest TrajOpt
+data. Validation always uses the same held-out random rollouts, so
 the error is comparable across iterations.
 
 A long fit checkpoints itself every ``CHECKPOINT_SECONDS`` (model weights,
