@@ -134,8 +134,9 @@ class Loop:
         self._periodic()  # a no-op once collected; an extension that adds them collects them here
         earlier = [{n: load_trajdata(self.traj_path(k, n)) for n in self.names} for k in range(1, i)]
         previous = self.model_path(i - 1) if i > 1 else None
+        periodic = self.run.path / "data" / "periodic" if self.cfg.collect.periodic_per_joint else None
         return fit_model(self.cfg, self.run.path / "data" / "random", earlier, previous, self.model_path(i),
-                         seed=self.cfg.seed, progress=self.progress)
+                         seed=self.cfg.seed, progress=self.progress, periodic_dir=periodic)
 
     def trajopt(self, i: int) -> dict[str, Any]:
         rng = np.random.default_rng([self.cfg.seed, i])

@@ -1,8 +1,8 @@
 """The model stage of the MBRL loop: fit on random data, refit on everything so far.
 
-Training data: the random rollouts less the held-out tenth (with
-``collect.periodic_per_joint``, the periodic ones of ``data/periodic`` beside
-``data/random`` too) and every earlier iteration's TrajOpt runs. The first
+Training data: the random rollouts less the held-out tenth (and the
+periodic rollouts of ``collect.periodic_per_joint`` when given) and every
+earlier iteration's TrajOpt runs. The first
 fit follows the paper's schedule (curricula on sequence length and designs
 per step). A refit continues the previous model at a lower learning rate
 with the full sequence length and all designs per step, and draws
@@ -129,12 +129,15 @@ def _train(trainer: ModelTrainer, steps: int, max_seconds: float, progress: bool
 
 
 def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, TrajData]],
-              previous: Path | None, out: Path, seed: int, progress: bool = True) -> dict[str, Any]:
-    """Fit (``previous`` None) or refit the model; save it as a checkpoint at ``out``; return figures."""
+              previous: Path | None, out: Path, seed: int, progress: bool = True,
+              periodic_dir: Path | None = None) -> dict[str, Any]:
+    """Fit (``previous`` None) or refit the model; save it as a checkpoint at ``out``; return figures.
+
+    ``periodic_dir``: periodic-action rollouts (``<design>.npz``) to train on beside the random ones.
+    """
     names = list(cfg.designs)
     random = load_rollouts(random_dir, names)
-    periodic = (load_rollouts(random_dir.parent / "periodic", names) if cfg.collect.periodic_per_joint
-                else {})
+    periodic = load_rollouts(periodic_dir, names) if periodic_dir is not None else {}
     train, val = {}, {}
     for n in names:
         tr, va = random[n].split(0.1, seed=cfg.seed)

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 
 from modules_hw.catalog import BASE_STATE_FIELDS
-from modules_hw.design import Design
+from modules_hw.design import Design, ModuleNode
 
 if TYPE_CHECKING:
     from policy.data import Rollouts
@@ -209,11 +209,10 @@ GAIT_GAIN = 6.0
 """Proportional gain [1/s] from joint-angle error to velocity command of the scripted gait."""
 
 
-def _is_leg(design: Design, node: object) -> bool:
+def _is_leg(design: Design, node: ModuleNode) -> bool:
     """A module on a body port with at least two joints and no continuous one (not a wheel)."""
-    mtype = design.catalog[node.type]  # type: ignore[attr-defined]
-    return (len(mtype.joints) >= 2 and not any(j.continuous for j in mtype.joints)
-            and getattr(node, "port", None) is not None)
+    mtype = design.catalog[node.type]
+    return len(mtype.joints) >= 2 and not any(j.continuous for j in mtype.joints) and node.port is not None
 
 
 def gait_actions(design: Design, state: np.ndarray, vmax: np.ndarray, t: float, direction: float = 1.0,

@@ -137,24 +137,19 @@ def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100, knot_every:
         u = periodic_random_actions(rng, env.num_joints, T, env.dt)
     else:
         u = smooth_random_actions(rng, env.num_joints, T, knot_every)
-    return _run(env, u)
-
-
-def _run(env: ModularEnv, actions: np.ndarray) -> tuple[np.ndarray, ...]:
-    T = len(actions)
     states = np.empty((T + 1, env.state_dim))
     torques = np.zeros((T, env.num_joints))
     valid = np.zeros(T, dtype=bool)
     states[0] = env.flat_state()
     for t in range(T):
-        result = env.step(actions[t])
+        result = env.step(u[t])
         states[t + 1] = env.flat_state()
         torques[t] = result.info["torque"]
         if result.terminated:
             states[t + 2 :] = states[t + 1]
             break
         valid[t] = True
-    return states, actions, torques, valid
+    return states, u, torques, valid
 
 
 # -- worker processes ---------------------------------------------------------------
