@@ -57,6 +57,7 @@ from policy.policy_net import build_policy
 from policy.rundir import RunDir, atomic_write_text
 from policy.torch_setup import configure_torch
 from policy.trajdata import TrajData, load_trajdata, save_trajdata
+from sim_backend.gaits import has_legs
 
 __all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "finalise", "CheckpointPolicy"]
 
@@ -115,28 +116,35 @@ class Loop:
         files = collect(self.names, c.rollouts_per_joint, self.run.path / "data" / "random",
                         workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
                         show_progress=self.progress, knot_every=c.knot_every)
-        files += self._periodic()
+        files += self._extra()
+        legged = [d for d in self.names if has_legs(Design.from_name(d))]
         n = sum((c.rollouts_per_joint + c.periodic_per_joint) * Design.from_name(d).num_joints for d in self.names)
+        n += sum(c.gait_per_joint * Design.from_name(d).num_joints for d in legged)
         return {"files": len(files), "rollouts": n, "steps": n * c.steps}
 
-    def _periodic(self) -> list[Path]:
-        """Collect the periodic rollouts of ``collect.periodic_per_joint`` (only what ``data/periodic`` lacks)."""
+    def _extra_dirs(self) -> list[tuple[str, Path, list[str], int]]:
+        """(family, directory, designs, rollouts per joint) of the extra action families the config asks for."""
         c = self.cfg.collect
-        if not c.periodic_per_joint:
-            return []
+        legged = [d for d in self.names if has_legs(Design.from_name(d))]
+        wanted = (("periodic", self.names, c.periodic_per_joint), ("gait", legged, c.gait_per_joint))
+        return [(f, self.run.path / "data" / f, names, k) for f, names, k in wanted if k and names]
+
+    def _extra(self) -> list[Path]:
+        """Collect the extra rollouts (``collect.periodic_per_joint``, ``gait_per_joint``) that ``data/`` lacks."""
         from sim_backend.rollouts import collect
 
-        return collect(self.names, c.periodic_per_joint, self.run.path / "data" / "periodic",
-                       workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
-                       show_progress=self.progress, actions="periodic")
+        c = self.cfg.collect
+        return [path for family, out, names, k in self._extra_dirs()
+                for path in collect(names, k, out, workers=default_workers(c.workers), seed=self.cfg.seed,
+                                    T=c.steps, show_progress=self.progress, actions=family)]
 
     def model(self, i: int) -> dict[str, Any]:
-        self._periodic()  # a no-op once collected; an extension that adds them collects them here
+        self._extra()  # a no-op once collected; an extension that adds them collects them here
         earlier = [{n: load_trajdata(self.traj_path(k, n)) for n in self.names} for k in range(1, i)]
         previous = self.model_path(i - 1) if i > 1 else None
-        periodic = self.run.path / "data" / "periodic" if self.cfg.collect.periodic_per_joint else None
+        extra = {out: names for _, out, names, _ in self._extra_dirs()}
         return fit_model(self.cfg, self.run.path / "data" / "random", earlier, previous, self.model_path(i),
-                         seed=self.cfg.seed, progress=self.progress, periodic_dir=periodic)
+                         seed=self.cfg.seed, progress=self.progress, extra_dirs=extra)
 
     def trajopt(self, i: int) -> dict[str, Any]:
         rng = np.random.default_rng([self.cfg.seed, i])
@@ -315,9 +323,10 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
 
 
 EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_seconds", "model.refit_lr_factor",
-                     "model.new_data_fraction", "collect.periodic_per_joint")
+                     "model.new_data_fraction", "collect.periodic_per_joint", "collect.gait_per_joint")
 """Settings an extension may change: they govern only the model refits of the iterations to come (periodic
-rollouts missing from ``RUN/data/periodic`` are collected before the next model stage)."""
+and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the next model
+stage)."""
 
 
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:

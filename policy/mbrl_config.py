@@ -52,11 +52,15 @@ class CollectConfig:
     periodic_per_joint: int = 0
     """Extra rollouts per joint with periodic random actions (``sim_backend.rollouts``; not the paper's: 0,
     off), in ``RUN/data/periodic``; model fits train on them beside the splines, validation stays on splines."""
+    gait_per_joint: int = 0
+    """Extra rollouts per joint of random scripted gaits (``sim_backend.gaits``; not the paper's: 0, off) on
+    the designs with legs, in ``RUN/data/gait``; used like the periodic ones."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.periodic_per_joint, bool) or not isinstance(self.periodic_per_joint, int) \
-                or self.periodic_per_joint < 0:
-            raise TrainConfigError(f"collect.periodic_per_joint must be an integer >= 0, got {self.periodic_per_joint!r}")
+        for key in ("periodic_per_joint", "gait_per_joint"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise TrainConfigError(f"collect.{key} must be an integer >= 0, got {value!r}")
         if not self.knot_every or any(not isinstance(k, int) or isinstance(k, bool) or k < 1
                                       for k in self.knot_every):
             raise TrainConfigError(f"collect.knot_every must be positive integers, got {self.knot_every!r}")

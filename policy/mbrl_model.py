@@ -1,7 +1,8 @@
 """The model stage of the MBRL loop: fit on random data, refit on everything so far.
 
 Training data: the random rollouts less the held-out tenth (and the
-periodic rollouts of ``collect.periodic_per_joint`` when given) and every
+periodic and gait rollouts of ``collect.periodic_per_joint`` and
+``gait_per_joint`` when given) and every
 earlier iteration's TrajOpt runs. The first
 fit follows the paper's schedule (curricula on sequence length and designs
 per step). A refit continues the previous model at a lower learning rate
@@ -130,18 +131,19 @@ def _train(trainer: ModelTrainer, steps: int, max_seconds: float, progress: bool
 
 def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, TrajData]],
               previous: Path | None, out: Path, seed: int, progress: bool = True,
-              periodic_dir: Path | None = None) -> dict[str, Any]:
+              extra_dirs: Mapping[Path, Sequence[str]] | None = None) -> dict[str, Any]:
     """Fit (``previous`` None) or refit the model; save it as a checkpoint at ``out``; return figures.
 
-    ``periodic_dir``: periodic-action rollouts (``<design>.npz``) to train on beside the random ones.
+    ``extra_dirs``: directories of other rollouts (``<design>.npz``, e.g. periodic or gait actions), each with
+    the designs it holds, to train on beside the random ones; validation stays on the random ones.
     """
     names = list(cfg.designs)
     random = load_rollouts(random_dir, names)
-    periodic = load_rollouts(periodic_dir, names) if periodic_dir is not None else {}
+    more = [load_rollouts(d, [n for n in held if n in names]) for d, held in (extra_dirs or {}).items()]
     train, val = {}, {}
     for n in names:
         tr, va = random[n].split(0.1, seed=cfg.seed)
-        extra = [periodic[n]] if n in periodic else []
+        extra = [m[n] for m in more if n in m]
         traj = [as_rollouts(e[n]) for e in earlier]
         train[n] = merge_rollouts([tr, *extra, *traj]) if extra or traj else tr
         val[n] = va

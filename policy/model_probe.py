@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
@@ -59,7 +58,8 @@ import numpy as np
 import torch
 
 from modules_hw.catalog import BASE_STATE_FIELDS
-from modules_hw.design import Design, ModuleNode
+from modules_hw.design import Design
+from sim_backend import gaits
 
 if TYPE_CHECKING:
     from policy.data import Rollouts
@@ -205,45 +205,13 @@ class GaitResponse:
     """Least-squares factor model ~ gain x sim of the x displacements."""
 
 
-GAIT_GAIN = 6.0
-"""Proportional gain [1/s] from joint-angle error to velocity command of the scripted gait."""
+def gait_actions(design: Design, state: np.ndarray, vmax: np.ndarray, t: float, direction: float = 1.0
+                 ) -> np.ndarray:
+    """The scripted gait's actions at time ``t`` [s] from the flat ``state`` (``sim_backend.gaits``).
 
-
-def _is_leg(design: Design, node: ModuleNode) -> bool:
-    """A module on a body port with at least two joints and no continuous one (not a wheel)."""
-    mtype = design.catalog[node.type]
-    return len(mtype.joints) >= 2 and not any(j.continuous for j in mtype.joints) and node.port is not None
-
-
-def gait_actions(design: Design, state: np.ndarray, vmax: np.ndarray, t: float, direction: float = 1.0,
-                 amplitude: float = 0.4, period: float = 0.75) -> np.ndarray:
-    """The scripted gait's actions at time ``t`` [s] from the flat ``state`` (module docstring).
-
-    ``direction`` +1 walks toward the body's +x, -1 toward -x. Legs are the
-    modules with at least two joints and no continuous one (no wheel); all
-    other joints are commanded to stand still.
+    ``direction`` +1 walks toward the body's +x, -1 toward -x.
     """
-    from sim_backend.env import state_slices
-
-    u = np.zeros(design.num_joints)
-    ports = design.catalog[design.root.type].ports
-    legs = sorted(int(m.port or 0) for m in design.modules if _is_leg(design, m))  # around the body, ports in angle order
-    joint = 0
-    for node, sl in zip(design.modules, state_slices(design), strict=True):
-        mtype = design.catalog[node.type]
-        n = len(mtype.joints)
-        if _is_leg(design, node):
-            assert node.port is not None
-            phase = 2 * math.pi * t / period + math.pi * (legs.index(node.port) % 2)
-            side = math.cos(ports[node.port - 1].yaw)  # sin of the port's angle around the body
-            q = state[sl][:n]
-            targets = [j.nominal for j in mtype.joints]
-            targets[0] += direction * amplitude * side * math.sin(phase)
-            targets[1] += -amplitude * max(0.0, math.cos(phase))
-            for i, target in enumerate(targets):
-                u[joint + i] = GAIT_GAIN * (target - q[i]) / vmax[joint + i]
-        joint += n
-    return np.clip(u, -1.0, 1.0)
+    return gaits.gait_actions(design, state, vmax, t, gaits.GaitParams(speed=direction))
 
 
 def gait_response(model: torch.nn.Module, design: Design, steps: int = 40) -> GaitResponse:
@@ -251,7 +219,7 @@ def gait_response(model: torch.nn.Module, design: Design, steps: int = 40) -> Ga
     from policy.linearize import ModelDynamics
     from sim_backend.env import ModularEnv
 
-    if not any(_is_leg(design, m) for m in design.modules):
+    if not any(gaits.is_leg(design, m) for m in design.modules):
         raise ValueError(f"{design.label()} has no legs: the scripted gait needs at least one")
     f = ModelDynamics(model, design)  # type: ignore[arg-type]
     sim: list[tuple[float, float, float]] = []
@@ -346,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
             replay = rollout_response(model, load_rollouts(Path(args.data), [name])[name], horizons)
             row["replay"] = [asdict(r) for r in replay]
         gait = None
-        if args.gait and any(_is_leg(design, m) for m in design.modules):
+        if args.gait and any(gaits.is_leg(design, m) for m in design.modules):
             gait = gait_response(model, design)
         if args.gait:
             row["gait"] = None if gait is None else asdict(gait)

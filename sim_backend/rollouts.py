@@ -12,7 +12,11 @@ frequency with its own amplitude in [0.3, 1] and phase. Every joint then
 cycles in step with the others, which walks a legged design somewhere in
 most rollouts and rarely flips it (a hexapod: 97 % of steps upright against
 71 % under the splines, twice the net displacement; docs/model_learning.md,
-"Does the model know walking?"). Each design gets
+"Does the model know walking?"). ``actions="gait"`` (designs with legs
+only; not the paper's) drives the legs with random scripted gaits of
+:mod:`sim_backend.gaits`, closed-loop, a new heading, turn, amplitude and
+period every ``GAIT_SEGMENT`` steps, with N(0, ``GAIT_NOISE``) added to
+their actions; other joints follow the splines. Each design gets
 ``rollouts_per_joint x num_joints`` rollouts of T = 100 steps, run in
 worker processes (each keeps its envs between tasks). Every rollout has
 its own seed derived from (seed, design, rollout index), so the data do not
@@ -58,6 +62,7 @@ from tqdm import tqdm
 from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
 from sim_backend.env import ModularEnv, SimConfig, state_slices
+from sim_backend.gaits import gait_actions, has_legs, is_leg, random_gait_params
 
 log = logging.getLogger(__name__)
 
@@ -78,8 +83,12 @@ __all__ = [
 FORMAT = "robotd-rollouts"
 FORMAT_VERSION = 1
 CHUNK = 10
-ACTION_FAMILIES = ("spline", "periodic")
+ACTION_FAMILIES = ("spline", "periodic", "gait")
 """The random action families :func:`collect` draws from (module docstring)."""
+GAIT_SEGMENT = 25
+"""Steps between new random gaits in the "gait" family."""
+GAIT_NOISE = 0.1
+"""Std of the Gaussian noise added to the gait's leg actions."""
 """Most rollouts per worker task (fewer for small designs, so work spreads evenly)."""
 
 
@@ -137,11 +146,21 @@ def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100, knot_every:
         u = periodic_random_actions(rng, env.num_joints, T, env.dt)
     else:
         u = smooth_random_actions(rng, env.num_joints, T, knot_every)
+    gaits = None
+    if actions == "gait":  # closed loop: the legs' actions are computed from the state at each step
+        legs = np.concatenate([np.full(len(env.design.catalog[m.type].joints), is_leg(env.design, m))
+                               for m in env.design.modules])
+        gaits = [random_gait_params(rng) for _ in range(-(-T // GAIT_SEGMENT))]
+        u = u.copy()
     states = np.empty((T + 1, env.state_dim))
     torques = np.zeros((T, env.num_joints))
     valid = np.zeros(T, dtype=bool)
     states[0] = env.flat_state()
     for t in range(T):
+        if gaits is not None:
+            gait = gait_actions(env.design, np.asarray(env.flat_state()), env.vmax, (t + 1) * env.dt,
+                                gaits[t // GAIT_SEGMENT])
+            u[t, legs] = np.clip(gait[legs] + rng.normal(0.0, GAIT_NOISE, int(legs.sum())), -1.0, 1.0)
         result = env.step(u[t])
         states[t + 1] = env.flat_state()
         torques[t] = result.info["torque"]
@@ -237,6 +256,8 @@ def collect(
         raise ValueError(f"knot_every must be positive control-step counts, got {knot_every!r}")
     if actions not in ACTION_FAMILIES:
         raise ValueError(f"unknown action family {actions!r}; choose one of {', '.join(ACTION_FAMILIES)}")
+    if actions == "gait" and (legless := [d.label() for d in ds if not has_legs(d)]):
+        raise ValueError(f"the gait action family needs legs; {', '.join(legless)} has none")
     nproc = workers or os.cpu_count() or 1
     pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints,
                                      _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots, actions)))

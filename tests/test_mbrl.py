@@ -311,7 +311,7 @@ def test_model_fit_trains_on_the_periodic_rollouts_too_and_validates_on_the_spli
             save_rollouts(tmp_path / kind / f"{name}.npz",
                           synthetic_rollouts(Design.from_name(name), episodes, 12, seed=i + 10 * episodes))
     with_periodic = mbrl_model.fit_model(cfg, tmp_path / "random", [], None, tmp_path / "a", seed=0, progress=False,
-                                         periodic_dir=tmp_path / "periodic")
+                                         extra_dirs={tmp_path / "periodic": cfg.designs})
     assert with_periodic["model_train_episodes"] == len(cfg.designs) * (9 + 7)  # 9 of 10 splines, all periodic
     off = replace(cfg, collect=replace(cfg.collect, periodic_per_joint=0))
     without = mbrl_model.fit_model(off, tmp_path / "random", [], None, tmp_path / "b", seed=0, progress=False)
