@@ -101,26 +101,32 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert first_final["summary"]["best_iteration"] == 1 and not (run / "stages" / "model_2.json").exists()
 
     # the finished run goes on for a second iteration when its config asks for one more, here with
-    # the beta-NLL loss for the refit and periodic rollouts beside the splines (settings an extension may change)
+    # the beta-NLL loss for the refit, and periodic and gait rollouts beside the splines (settings an extension
+    # may change)
     config.write_text(TINY.replace("val_windows = 20", "val_windows = 20\nnll_beta = 1.0")
-                      .replace("workers = 1\n", "workers = 1\nperiodic_per_joint = 1\n", 1))
-    assert not (run / "data" / "periodic").exists()
+                      .replace("workers = 1\n", "workers = 1\nperiodic_per_joint = 1\ngait_per_joint = 1\n", 1))
+    assert not (run / "data" / "periodic").exists() and not (run / "data" / "gait").exists()
     third = _train(config, run)
     out, _ = third.communicate(timeout=240)
     assert third.returncode == 0, out
     log = (run / "train.log").read_text()
     assert "extending the run from 1 to 2 iterations" in log
-    assert "from iteration 2 on: collect.periodic_per_joint 0 -> 1, model.nll_beta 0.0 -> 1.0" in log
+    assert ("from iteration 2 on: collect.gait_per_joint 0 -> 1, collect.periodic_per_joint 0 -> 1, "
+            "model.nll_beta 0.0 -> 1.0") in log
     changes = json.loads((run / "config_changes.json").read_text())
-    assert changes == [{"from_iteration": 2, "changes": {"collect.periodic_per_joint": [0, 1],
+    assert changes == [{"from_iteration": 2, "changes": {"collect.gait_per_joint": [0, 1],
+                                                         "collect.periodic_per_joint": [0, 1],
                                                          "model.nll_beta": [0.0, 1.0]}}]
     periodic = {n: load_rollouts(run / "data" / "periodic" / f"{n}.npz") for n in ("wnwwnw", "lnllnl")}
     assert {n: (len(r), r.meta["actions"]) for n, r in periodic.items()} == {"wnwwnw": (8, "periodic"),
                                                                             "lnllnl": (12, "periodic")}
+    # gaits only where there are legs: lnllnl, not wnwwnw
+    assert sorted(p.name for p in (run / "data" / "gait").iterdir()) == ["lnllnl.npz"]
+    assert load_rollouts(run / "data" / "gait" / "lnllnl.npz").meta["actions"] == "gait"
     model_2 = json.loads((run / "stages" / "model_2.json").read_text())["summary"]
     model_1 = json.loads((run / "stages" / "model_1.json").read_text())["summary"]
-    # the refit trains on the splines, the first iteration's MPC runs and now the 20 periodic rollouts
-    assert model_2["model_train_episodes"] == model_1["model_train_episodes"] + 3 * 2 + 20
+    # the refit trains on the splines, the first iteration's MPC runs and now the 20 periodic and 12 gait rollouts
+    assert model_2["model_train_episodes"] == model_1["model_train_episodes"] + 3 * 2 + 20 + 12
     trained = lambda i: json.loads((run / f"iter{i}" / "model" / "manifest.json").read_text())["train"]  # noqa: E731
     assert trained(1)["nll_beta"] == 0.0 and trained(2)["nll_beta"] == 1.0
     for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "bc_2", "eval_2", "final"):
@@ -179,6 +185,8 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
         2, ["model.nll_beta", "model.refit_max_seconds"])
     periodic = {**stored, "iterations": 3, "collect": {**stored["collect"], "periodic_per_joint": 4}}
     assert check_resume(stored, periodic, tmp_path) == (2, ["collect.periodic_per_joint"])
+    gait = {**stored, "iterations": 3, "collect": {**stored["collect"], "gait_per_joint": 2}}
+    assert check_resume(stored, gait, tmp_path) == (2, ["collect.gait_per_joint"])
     with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
         check_resume(stored, {**stored, "iterations": 3, "model": {**stored["model"], "hidden": 8}}, tmp_path)
     # the command refuses before touching the run directory
@@ -214,6 +222,9 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text("[collect]\nperiodic_per_joint = -1\n")
     with pytest.raises(TrainConfigError, match=r"collect\.periodic_per_joint must be an integer >= 0, got -1"):
         load_config(bad)
+    bad.write_text("[collect]\ngait_per_joint = 1.5\n")
+    with pytest.raises(TrainConfigError, match=r"\[collect\]: gait_per_joint must be a int, got 1\.5"):
+        load_config(bad)
     bad.write_text("[model]\nnll_beta = 1.5\n")
     with pytest.raises(TrainConfigError, match=r"model\.nll_beta must lie in \[0, 1\], got 1\.5"):
         load_config(bad)
@@ -244,6 +255,8 @@ def test_shipped_configs_load() -> None:
     # the shipped policy's: cpu_beta.toml with three iterations and periodic rollouts, nothing else
     periodic = load_config(root / "cpu_beta_periodic.toml")
     assert periodic == replace(beta, iterations=3, collect=replace(beta.collect, periodic_per_joint=8))
+    gait = load_config(root / "cpu_beta_gait.toml")
+    assert gait == replace(periodic, collect=replace(periodic.collect, gait_per_joint=8))
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
