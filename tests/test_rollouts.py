@@ -132,6 +132,16 @@ def test_cli_collect_writes_and_summarises(tmp_path: Path) -> None:
                           timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert load_rollouts(sines / "wnwwnw.npz").meta["actions"] == "periodic"
+    walks = tmp_path / "walks"
+    gait = [*cmd[:-1], str(walks), "--actions", "gait"]
+    gait[gait.index("--designs") + 1] = "wnwwnw,lnllnl"
+    proc = subprocess.run(gait, capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert "skipping 1 designs without legs: wnwwnw" in proc.stdout
+    assert sorted(p.name for p in walks.iterdir()) == ["lnllnl.npz"]
+    gait[gait.index("--designs") + 1] = "wnwwnw"
+    proc = subprocess.run(gait, capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode != 0 and "--actions gait needs designs with legs, and none of wnwwnw has any" in proc.stderr
 
 
 def test_knot_spacings_cycle_over_rollouts_and_are_recorded(tmp_path: Path) -> None:

@@ -19,9 +19,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=100, help="control steps per rollout (default 100)")
     p.add_argument("--knot-every", default="10",
                    help="spline knot spacing in steps, or a comma list cycled over rollouts, e.g. 10,10,3 (default 10)")
-    p.add_argument("--actions", choices=("spline", "periodic"), default="spline",
-                   help="random action family: the paper's smooth splines (default) or per-joint sines of one "
-                        "frequency per rollout (see sim_backend/rollouts.py)")
+    p.add_argument("--actions", choices=("spline", "periodic", "gait"), default="spline",
+                   help="random action family: the paper's smooth splines (default), per-joint sines of one "
+                        "frequency per rollout, or random scripted gaits on the legs (designs with legs only; "
+                        "see sim_backend/rollouts.py)")
     p.add_argument("--no-start-noise", action="store_true", help="start every rollout from the nominal pose")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output directory")
@@ -44,6 +45,16 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--knot-every {args.knot_every!r}: expected step counts like 10 or 10,10,3") from None
     if min(knots) < 1:
         raise ConfigError(f"--knot-every {args.knot_every!r}: spacings must be at least 1 step")
+    if args.actions == "gait":
+        from modules_hw.design import Design
+        from sim_backend.gaits import has_legs
+
+        legless = [n for n in names if not has_legs(Design.from_name(n))]
+        if len(legless) == len(names):
+            raise ConfigError(f"--actions gait needs designs with legs, and none of {', '.join(legless)} has any")
+        if legless:
+            print(f"--actions gait: skipping {len(legless)} designs without legs: {', '.join(legless)}")
+        names = [n for n in names if n not in legless]
     start = time.monotonic()
     files = collect(
         names, args.rollouts_per_joint, args.out, workers=args.workers, seed=args.seed, T=args.steps,
