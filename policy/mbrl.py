@@ -117,9 +117,9 @@ class Loop:
                         workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
                         show_progress=self.progress, knot_every=c.knot_every)
         files += self._extra()
-        legged = [d for d in self.names if has_legs(Design.from_name(d))]
-        n = sum((c.rollouts_per_joint + c.periodic_per_joint) * Design.from_name(d).num_joints for d in self.names)
-        n += sum(c.gait_per_joint * Design.from_name(d).num_joints for d in legged)
+        joints = {d: Design.from_name(d).num_joints for d in self.names}
+        n = sum(c.rollouts_per_joint * j for j in joints.values())
+        n += sum(k * joints[d] for _, _, names, k in self._extra_dirs() for d in names)
         return {"files": len(files), "rollouts": n, "steps": n * c.steps}
 
     def _extra_dirs(self) -> list[tuple[str, Path, list[str], int]]:
