@@ -62,7 +62,7 @@ from tqdm import tqdm
 from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
 from sim_backend.env import ModularEnv, SimConfig, state_slices
-from sim_backend.gaits import gait_actions, has_legs, is_leg, random_gait_params
+from sim_backend.gaits import GAIT_GAIN, gait_actions, has_legs, is_leg, random_gait_params
 
 log = logging.getLogger(__name__)
 
@@ -352,7 +352,7 @@ class _Pending:
 def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int, ...] = (10,),
           actions: str = "spline") -> dict[str, Any]:
     """A file's meta; "actions" is recorded only for a family other than the paper's splines (older files
-    have none and stay valid)."""
+    have none and stay valid), and the gait family's settings with it."""
     slices, cfg = state_slices(design), SimConfig()
     joints = [j for m in design.modules for j in design.catalog[m.type].joints]
     return {
@@ -375,6 +375,7 @@ def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int
         "catalog": design.catalog.to_json(),
         "sim": asdict(SimConfig()),
         **({"actions": actions} if actions != "spline" else {}),
+        **({"gait": {"segment": GAIT_SEGMENT, "noise": GAIT_NOISE, "gain": GAIT_GAIN}} if actions == "gait" else {}),
     }
 
 

@@ -70,6 +70,7 @@ def test_gait_rollouts_walk_the_legs_and_leave_the_wheels_on_splines(tmp_path: P
     (plain,) = collect(["llwwll"], 1, tmp_path / "spline", workers=1, seed=2, T=40, show_progress=False)
     gait, spline = load_rollouts(path), load_rollouts(plain)
     assert gait.meta["actions"] == "gait" and len(gait) == len(spline) == 16
+    assert gait.meta["gait"] == {"segment": 25, "noise": 0.1, "gain": 6.0} and "gait" not in spline.meta
     wheels, legs = _joint_columns(gait.design, leg=False), _joint_columns(gait.design, leg=True)
     # the wheels get the splines of the same seed; the legs do not
     np.testing.assert_array_equal(gait.actions[:, :, wheels], spline.actions[:, :, wheels])
