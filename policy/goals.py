@@ -98,14 +98,24 @@ def sample_goal_velocities(
     n: int,
     limits: GoalLimits = DEFAULT_LIMITS,
     turn_std: float = 0.3,
+    stratified: bool = False,
 ) -> np.ndarray:
     """``n`` training goals ``[n, 3]``.
 
     Heading uniform on the circle; speed ``max * sqrt(U)`` (density rising
     linearly toward the maximum); turning rate ``N(0, turn_std * max)``
     clipped to the limit.
+
+    ``stratified``: the headings are drawn one in each of ``n`` equal sectors
+    of the circle, in random order. Each goal still has the same
+    distribution, but a few goals cover every direction evenly: of 24
+    i.i.d. headings a 60-degree sector gets Binomial(24, 1/6), one or none
+    7 % of the time; stratified, always 4.
     """
-    heading = rng.uniform(-np.pi, np.pi, n)
+    if stratified:
+        heading = -np.pi + 2.0 * np.pi * (rng.permutation(n) + rng.uniform(0.0, 1.0, n)) / max(n, 1)
+    else:
+        heading = rng.uniform(-np.pi, np.pi, n)
     speed = limits.max_speed * np.sqrt(rng.uniform(0.0, 1.0, n))
     turn = np.clip(rng.normal(0.0, turn_std * limits.max_yaw_rate, n), -limits.max_yaw_rate, limits.max_yaw_rate)
     return np.stack([speed * np.cos(heading), speed * np.sin(heading), turn], axis=-1)

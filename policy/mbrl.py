@@ -151,7 +151,7 @@ class Loop:
         t = self.cfg.trajopt
         tasks = []
         for n in self.names:
-            goals = sample_goal_velocities(rng, t.runs_per_design)
+            goals = sample_goal_velocities(rng, t.runs_per_design, stratified=t.stratified_goals)
             tasks.append(_TrajTask(n, goals, self._starts(i, n, rng), int(rng.integers(2**31)), t,
                                    self.model_path(i), self.policy_path(i - 1) if i > 1 else None,
                                    self.traj_path(i, n)))

@@ -145,6 +145,8 @@ class TrajOptConfig:
     """Std of the joint-angle noise added to resampled start states [rad]."""
     gait_amplitude: float = 0.0
     """Amplitude of the optional alternating-tripod cost term [rad] (0: off; the paper's value 0.65)."""
+    stratified_goals: bool = False
+    """Draw each design's goal headings one per sector of the circle (``policy.goals``); the paper: i.i.d."""
     workers: int = 1
     """Processes planning designs in parallel (each with one torch thread when more than one)."""
 

@@ -97,3 +97,20 @@ def test_training_goals_follow_the_distribution() -> None:
     assert counts.min() > 0.9 * counts.max()  # roughly uniform heading
     assert np.std(g[:, 2]) == pytest.approx(0.3 * 1.1, rel=0.05)
     assert np.abs(g[:, 2]).max() <= 1.1
+
+
+def test_stratified_goals_put_one_heading_in_each_sector_and_keep_the_distribution() -> None:
+    rng = np.random.default_rng(1)
+    g = goals.sample_goal_velocities(rng, 24, stratified=True)
+    heading = np.arctan2(g[:, 1], g[:, 0])
+    assert np.histogram(heading, bins=24, range=(-math.pi, math.pi))[0].tolist() == [1] * 24
+    assert not np.all(np.diff(heading) > 0)  # in random order, not swept round the circle
+    # pooled over many draws, the heading is uniform, each goal's slot random, speed and turn as before
+    many = np.concatenate([goals.sample_goal_velocities(rng, 24, stratified=True) for _ in range(800)])
+    first = np.arctan2(many[::24, 1], many[::24, 0])  # the first goal of every draw
+    assert np.histogram(first, bins=4, range=(-math.pi, math.pi))[0].min() > 0.7 * 200
+    speed = np.hypot(many[:, 0], many[:, 1])
+    assert speed.max() <= 0.314 + 1e-12 and np.mean(speed > 0.157) == pytest.approx(0.75, abs=0.02)
+    assert np.std(many[:, 2]) == pytest.approx(0.3 * 1.1, rel=0.05)
+    iid = goals.sample_goal_velocities(np.random.default_rng(1), 24)
+    assert np.histogram(np.arctan2(iid[:, 1], iid[:, 0]), bins=24, range=(-math.pi, math.pi))[0].max() > 1
