@@ -31,7 +31,7 @@ in PyBullet, forward and backward along x (:func:`gait_response`): each
 leg's first joint swings along the body, its second lifts the foot during
 the swing, legs that follow each other around the body half a cycle apart
 (an alternating tripod on a hexapod, a trot on four legs), joint angles held on their targets by a proportional velocity
-command. The recorded actions are then fed to the model from the same
+command (``sim_backend.gaits``). The recorded actions are then fed to the model from the same
 start. It answers whether the model knows walking: a hexapod walks about
 0.3 m/s this way.
 
