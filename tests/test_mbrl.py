@@ -257,6 +257,10 @@ def test_shipped_configs_load() -> None:
     assert periodic == replace(beta, iterations=3, collect=replace(beta.collect, periodic_per_joint=8))
     gait = load_config(root / "cpu_beta_gait.toml")
     assert gait == replace(periodic, collect=replace(periodic.collect, gait_per_joint=8))
+    gait_long = load_config(root / "cpu_beta_gait_long.toml")
+    assert gait_long == replace(gait, iterations=4, model=replace(gait.model, refit_steps=3000, refit_max_seconds=3000.0))
+    strat = load_config(root / "cpu_beta_periodic_strat.toml")
+    assert strat == replace(periodic, trajopt=replace(periodic.trajopt, stratified_goals=True))
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
