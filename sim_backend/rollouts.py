@@ -83,13 +83,13 @@ __all__ = [
 FORMAT = "robotd-rollouts"
 FORMAT_VERSION = 1
 CHUNK = 10
+"""Most rollouts per worker task (fewer for small designs, so work spreads evenly)."""
 ACTION_FAMILIES = ("spline", "periodic", "gait")
 """The random action families :func:`collect` draws from (module docstring)."""
 GAIT_SEGMENT = 25
 """Steps between new random gaits in the "gait" family."""
 GAIT_NOISE = 0.1
 """Std of the Gaussian noise added to the gait's leg actions."""
-"""Most rollouts per worker task (fewer for small designs, so work spreads evenly)."""
 
 
 class RolloutFormatError(ValueError):
@@ -151,7 +151,6 @@ def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100, knot_every:
         legs = np.concatenate([np.full(len(env.design.catalog[m.type].joints), is_leg(env.design, m))
                                for m in env.design.modules])
         gaits = [random_gait_params(rng) for _ in range(-(-T // GAIT_SEGMENT))]
-        u = u.copy()
     states = np.empty((T + 1, env.state_dim))
     torques = np.zeros((T, env.num_joints))
     valid = np.zeros(T, dtype=bool)
