@@ -219,7 +219,7 @@ def gait_response(model: torch.nn.Module, design: Design, steps: int = 40) -> Ga
     from policy.linearize import ModelDynamics
     from sim_backend.env import ModularEnv
 
-    if not any(gaits.is_leg(design, m) for m in design.modules):
+    if not gaits.has_legs(design):
         raise ValueError(f"{design.label()} has no legs: the scripted gait needs at least one")
     f = ModelDynamics(model, design)  # type: ignore[arg-type]
     sim: list[tuple[float, float, float]] = []
@@ -314,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
             replay = rollout_response(model, load_rollouts(Path(args.data), [name])[name], horizons)
             row["replay"] = [asdict(r) for r in replay]
         gait = None
-        if args.gait and any(gaits.is_leg(design, m) for m in design.modules):
+        if args.gait and gaits.has_legs(design):
             gait = gait_response(model, design)
         if args.gait:
             row["gait"] = None if gait is None else asdict(gait)
