@@ -27,7 +27,7 @@ from policy.mbrl_config import BCConfig
 from policy.policy_net import PolicyLayout, noise_std, policy_forward
 from policy.trajdata import TrajData
 
-__all__ = ["BCData", "bc_pairs", "gaussian_nll", "BCResult", "annealed_lr", "train_bc"]
+__all__ = ["BCData", "bc_pairs", "gaussian_nll", "BCResult", "annealed_lr", "bc_step", "train_bc"]
 
 
 @dataclass(frozen=True)
@@ -120,6 +120,23 @@ def annealed_lr(lr: float, final_factor: float, spent: float) -> float:
     return lr * (final_factor + (1.0 - final_factor) * f)
 
 
+def bc_step(net: ModularGNN, opt: torch.optim.Optimizer, train: Sequence[BCData], cfg: BCConfig,
+            gen: torch.Generator) -> float:
+    """One optimiser step on ``cfg.batch_per_design`` random pairs of every design (noise added); the loss."""
+    idx = [torch.randint(len(d), (cfg.batch_per_design,), generator=gen) for d in train]
+    inputs = [d.inputs[i] + torch.randn(len(i), d.inputs.shape[1], generator=gen) * d.noise
+              for d, i in zip(train, idx, strict=True)]
+    outs = policy_forward(net, [d.design for d in train], inputs)
+    loss = torch.stack([
+        _loss(o, PolicyLayout.of(d.design), d.u[i], d.tau[i], d.tau_mask[i], cfg.torque_weight, cfg.nll_beta)
+        for o, d, i in zip(outs, train, idx, strict=True)
+    ]).mean()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return float(loss.detach())
+
+
 def train_bc(
     net: ModularGNN, data: Sequence[BCData], cfg: BCConfig, seed: int = 0, progress: bool = True,
     val_fraction: float = 0.1,
@@ -133,8 +150,6 @@ def train_bc(
     val = [s[1] for s in splits]
     if not train:
         raise ValueError("behaviour cloning needs at least one design with two or more pairs")
-    designs = [d.design for d in train]
-    layouts_ = [PolicyLayout.of(d) for d in designs]
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     tail: list[float] = []
     start = time.monotonic()
@@ -153,20 +168,10 @@ def train_bc(
                 spent = max(spent, (now - start) / cfg.max_seconds)
             for group in opt.param_groups:
                 group["lr"] = annealed_lr(cfg.lr, cfg.lr_final_factor, spent)
-        idx = [torch.randint(len(d), (cfg.batch_per_design,), generator=gen) for d in train]
-        inputs = [d.inputs[i] + torch.randn(len(i), d.inputs.shape[1], generator=gen) * d.noise
-                  for d, i in zip(train, idx, strict=True)]
-        outs = policy_forward(net, designs, inputs)
-        loss = torch.stack([
-            _loss(o, lay, d.u[i], d.tau[i], d.tau_mask[i], cfg.torque_weight, cfg.nll_beta)
-            for o, lay, d, i in zip(outs, layouts_, train, idx, strict=True)
-        ]).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        tail = (tail + [loss.item()])[-max(10, cfg.steps // 10):]
+        loss = bc_step(net, opt, train, cfg, gen)
+        tail = (tail + [loss])[-max(10, cfg.steps // 10):]
         if step % 50 == 0:
-            bar.set_postfix(loss=f"{loss.item():.3f}")
+            bar.set_postfix(loss=f"{loss:.3f}")
     val_loss, val_mse = evaluate_bc(net, val, cfg.torque_weight)
     return BCResult(float(np.mean(tail)) if tail else float("nan"), val_loss, val_mse,
                     sum(len(d) for d in train), steps_done)

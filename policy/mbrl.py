@@ -30,7 +30,7 @@ import multiprocessing
 import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +59,8 @@ from policy.torch_setup import configure_torch
 from policy.trajdata import TrajData, load_trajdata, save_trajdata
 from sim_backend.gaits import has_legs
 
-__all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "finalise", "CheckpointPolicy"]
+__all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "RESUME_MAY_CHANGE", "finalise",
+           "CheckpointPolicy"]
 
 
 class CheckpointPolicy:
@@ -298,9 +299,16 @@ def finalise(run_dir: Path, cfg: MBRLConfig, progress: bool = True, designs: str
     return {"best_iteration": best, **{f"final_metric_{k}": v for k, v in eval_report.set_means(results).items()}}
 
 
-def run_from_config(config_path: Path, run_dir: Path) -> int:
-    """``robotd train --config FILE --run DIR``: run or resume the whole loop; returns an exit code."""
+def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None) -> int:
+    """``robotd train --config FILE --run DIR``: run or resume the whole loop; returns an exit code.
+
+    ``threads`` (``--threads``) overrides the config's ``threads`` for this invocation.
+    """
     cfg = load_config(config_path)
+    if threads is not None:
+        if threads < 1:
+            raise TrainConfigError(f"--threads must be at least 1, got {threads}")
+        cfg = replace(cfg, threads=threads)
     run = RunDir(run_dir)
     stored = run.path / "config.json"
     current = json.dumps(config_to_dict(cfg), indent=1, sort_keys=True)
@@ -309,10 +317,16 @@ def run_from_config(config_path: Path, run_dir: Path) -> int:
         started, changed = check_resume(json.loads(json.dumps(before)), json.loads(current), run_dir)
         if started < cfg.iterations:
             run.log(f"extending the run from {started} to {cfg.iterations} iterations")
-            if changed:  # they apply from the first model stage not run yet
-                first = next((i for i in range(1, cfg.iterations + 1) if not run.done(f"model_{i}")), started + 1)
-                _record_changes(run, first, before, json.loads(current), changed)
             run.marker("final").unlink(missing_ok=True)  # the best of more iterations is exported again
+        after = json.loads(current)
+        refits = [k for k in changed if k not in RESUME_MAY_CHANGE]
+        if refits:  # they apply from the first model stage not run yet
+            first = next((i for i in range(1, cfg.iterations + 1) if not run.done(f"model_{i}")), started + 1)
+            _record_changes(run, first, before, after, refits)
+        cores = [k for k in changed if k in RESUME_MAY_CHANGE]
+        if cores:  # they apply from the next stage on
+            first = next((i for i in range(1, cfg.iterations + 1) if not run.done(f"eval_{i}")), cfg.iterations)
+            _record_changes(run, first, before, after, cores)
     atomic_write_text(stored, current)
     shutil.copyfile(config_path, run.path / "config.toml")
     configure_torch(cfg.threads)
@@ -327,6 +341,11 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
 """Settings an extension may change: they govern only the model refits of the iterations to come (periodic
 and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the next model
 stage)."""
+
+RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")
+"""Settings any resume may change: how the work is spread over the cores. Rollouts, MPC runs and evaluations
+are seeded per item, so these change results only by floating-point summation order, except that a stage
+with a wall-time cap (model fits, behaviour cloning) gets through more or fewer steps before it."""
 
 
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
@@ -345,7 +364,7 @@ def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
 
 def _record_changes(run: RunDir, first: int, before: dict[str, Any], after: dict[str, Any],
                     changed: list[str]) -> None:
-    """Log the settings an extension changes and append them to ``RUN/config_changes.json``."""
+    """Log the settings a resume changes and append them to ``RUN/config_changes.json``."""
     def value(cfg: dict[str, Any], key: str) -> Any:
         section, _, name = key.partition(".")
         return cfg.get(section, {}).get(name) if name else cfg.get(section)
@@ -366,16 +385,20 @@ def check_resume(stored: dict[str, Any], current: dict[str, Any], run_dir: Path)
     on with the new iterations and exports its best policy again. An
     extension may also change the settings of :data:`EXTEND_MAY_CHANGE`,
     which apply to every stage not run yet (the stages already run keep
-    theirs; ``RUN/config_changes.json`` records the change). Anything else
-    (fewer iterations included) names the differing keys and refuses.
+    theirs; ``RUN/config_changes.json`` records the change). Any resume
+    may change the settings of :data:`RESUME_MAY_CHANGE` (recorded the same
+    way). Anything else (fewer iterations included) names the differing
+    keys and refuses.
     """
     differ = _differences(stored, current)
     before, now = int(stored["iterations"]), int(current["iterations"])
-    allowed = set(EXTEND_MAY_CHANGE) if now > before else set()
+    allowed = set(RESUME_MAY_CHANGE) | (set(EXTEND_MAY_CHANGE) if now > before else set())
     refused = [k for k in differ if k not in allowed]
     if refused:
-        hint = (f"; when adding iterations, only {', '.join(EXTEND_MAY_CHANGE)} may change" if now > before else
-                "; resume with the same config, only more iterations, or start a new run directory")
+        hint = (f"; when adding iterations, only {', '.join(EXTEND_MAY_CHANGE + RESUME_MAY_CHANGE)} may change"
+                if now > before else
+                f"; resume with the same config (only {', '.join(RESUME_MAY_CHANGE)} may change), more "
+                "iterations, or start a new run directory")
         raise TrainConfigError(f"{run_dir} was started with a different config (differs in: {', '.join(refused)})"
                                f"{hint}")
     if now < before:

@@ -67,10 +67,10 @@ workers = 1
 """
 
 
-def _train(config: Path, run: Path) -> subprocess.Popen[str]:
+def _train(config: Path, run: Path, *extra: str) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "robotd.cli", "train", "--config", str(config), "--run", str(run)],
+        [sys.executable, "-m", "robotd.cli", "train", "--config", str(config), "--run", str(run), *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
     )
 
@@ -90,12 +90,14 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     model_stamp = (run / "iter1" / "model" / "weights.pt").stat().st_mtime_ns
     assert not (run / "stages" / "final.json").exists()
 
-    second = _train(config, run)
+    second = _train(config, run, "--threads", "2")  # a resume may use more (or fewer) threads
     out, _ = second.communicate(timeout=240)
     assert second.returncode == 0, out
     log = (run / "train.log").read_text()
     assert "stage collect: already finished, skipped" in log
     assert "stage model_1: already finished, skipped" in log
+    assert "from iteration 1 on: threads 1 -> 2" in log
+    assert json.loads((run / "config.json").read_text())["threads"] == 2
     assert (run / "iter1" / "model" / "weights.pt").stat().st_mtime_ns == model_stamp
     first_final = json.loads((run / "stages" / "final.json").read_text())
     assert first_final["summary"]["best_iteration"] == 1 and not (run / "stages" / "model_2.json").exists()
@@ -113,8 +115,11 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert "extending the run from 1 to 2 iterations" in log
     assert ("from iteration 2 on: collect.gait_per_joint 0 -> 1, collect.periodic_per_joint 0 -> 1, "
             "model.nll_beta 0.0 -> 1.0") in log
+    assert "from iteration 2 on: threads 2 -> 1" in log  # back to the config's own
     changes = json.loads((run / "config_changes.json").read_text())
-    assert changes == [{"from_iteration": 2, "changes": {"collect.gait_per_joint": [0, 1],
+    assert changes[0] == {"from_iteration": 1, "changes": {"threads": [1, 2]}}
+    assert changes[-1] == {"from_iteration": 2, "changes": {"threads": [2, 1]}}
+    assert changes[1:-1] == [{"from_iteration": 2, "changes": {"collect.gait_per_joint": [0, 1],
                                                          "collect.periodic_per_joint": [0, 1],
                                                          "model.nll_beta": [0.0, 1.0]}}]
     periodic = {n: load_rollouts(run / "data" / "periodic" / f"{n}.npz") for n in ("wnwwnw", "lnllnl")}
@@ -189,6 +194,11 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
     assert check_resume(stored, gait, tmp_path) == (2, ["collect.gait_per_joint"])
     with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
         check_resume(stored, {**stored, "iterations": 3, "model": {**stored["model"], "hidden": 8}}, tmp_path)
+    # any resume may change how the work is spread over the cores, and that alone
+    cores = {**stored, "threads": stored["threads"] + 1, "trajopt": {**stored["trajopt"], "workers": 3}}
+    assert check_resume(stored, cores, tmp_path) == (2, ["threads", "trajopt.workers"])
+    with pytest.raises(TrainConfigError, match=r"differs in: seed\).*only threads, collect\.workers"):
+        check_resume(stored, {**cores, "seed": 1}, tmp_path)
     # the command refuses before touching the run directory
     run = tmp_path / "run"
     run.mkdir()

@@ -4,7 +4,8 @@
   trains the dynamics model (GNN or an MLP baseline) with periodic
   validation and atomic checkpoints; ``--resume`` continues from CKPT.
 - ``robotd train --config FILE --run DIR`` runs the model-based RL loop
-  (``policy.mbrl``) described by a TOML file into a run directory.
+  (``policy.mbrl``) described by a TOML file into a run directory;
+  ``--threads N`` overrides the config's ``threads`` (a resume may change it).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="beta-NLL loss in [0, 1] (default 0, the paper's plain Gaussian NLL; 1: squared-error "
                         "gradients for the means)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; with --config: the config's threads)")
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the final validation as JSON")
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if args.config is not None or args.run is not None:
         if args.config is None or args.run is None or args.stage is not None:
             raise ConfigError("the MBRL loop needs both --config FILE and --run DIR (and no --stage)")
-        return _run_mbrl(args.config, args.run)
+        return _run_mbrl(args.config, args.run, args.threads)
     if args.stage != "model":
         raise ConfigError("give --stage model (with --data, --out) or --config FILE --run DIR")
     if not args.data or not args.out:
@@ -59,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     return _run_model(args)
 
 
-def _run_mbrl(config: Path, run_dir: Path) -> int:
+def _run_mbrl(config: Path, run_dir: Path, threads: int | None = None) -> int:
     import importlib
 
     from robotd.errors import ConfigError
@@ -73,7 +75,7 @@ def _run_mbrl(config: Path, run_dir: Path) -> int:
                           "train the model alone with --stage model") from exc
     if not config.is_file():
         raise ConfigError(f"config file {config} does not exist")
-    return int(mbrl.run_from_config(config, run_dir))
+    return int(mbrl.run_from_config(config, run_dir, threads=threads))
 
 
 def _run_model(args: argparse.Namespace) -> int:
