@@ -153,7 +153,7 @@ class Loop:
         tasks = []
         for n in self.names:
             goals = sample_goal_velocities(rng, t.runs_per_design, stratified=t.stratified_goals)
-            tasks.append(_TrajTask(n, goals, self._starts(i, n, rng), int(rng.integers(2**31)), t,
+            tasks.append(_TrajTask(n, goals, self._starts(i, n, rng, goals), int(rng.integers(2**31)), t,
                                    self.model_path(i), self.policy_path(i - 1) if i > 1 else None,
                                    self.traj_path(i, n)))
         workers = default_workers(t.workers)
@@ -169,16 +169,23 @@ class Loop:
                 "runs": len(scores), **{f"seconds_{k}": v for k, v in clock.items()},
                 **{f"mpc_metric_{o['design']}": float(np.mean(o["scores"])) for o in outs}}
 
-    def _starts(self, i: int, name: str, rng: np.random.Generator) -> np.ndarray | None:
-        from policy.mpc import resample_starts
+    def _starts(self, i: int, name: str, rng: np.random.Generator, goals: np.ndarray) -> np.ndarray | None:
+        """Start states of iteration ``i``'s runs of ``name`` (NaN rows: from rest), or None (all from rest)."""
+        from policy.mpc import resample_starts, student_starts
 
         t = self.cfg.trajopt
         n_re = int(round(t.resample_fraction * t.runs_per_design)) if i > 1 else 0
         if n_re == 0:
             return None
-        earlier = TrajData.concat([load_trajdata(self.traj_path(k, name)) for k in range(1, i)])
-        starts = np.full((t.runs_per_design, earlier.states.shape[-1]), np.nan)
-        starts[:n_re] = resample_starts(rng, earlier, n_re, t.start_joint_noise)
+        if t.start_states == "student":
+            design = Design.from_name(name)
+            drive = CheckpointPolicy(self.policy_path(i - 1))(design)
+            picked = student_starts(design, drive, goals[:n_re], t.replans * t.execute, rng, t.start_joint_noise)
+        else:
+            earlier = TrajData.concat([load_trajdata(self.traj_path(k, name)) for k in range(1, i)])
+            picked = resample_starts(rng, earlier, n_re, t.start_joint_noise)
+        starts = np.full((t.runs_per_design, picked.shape[-1]), np.nan)
+        starts[:n_re] = picked
         return starts
 
     def bc(self, i: int) -> dict[str, Any]:

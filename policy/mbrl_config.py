@@ -25,6 +25,7 @@ __all__ = [
     "CollectConfig",
     "ModelConfig",
     "TrajOptConfig",
+    "START_STATES",
     "BCConfig",
     "EvalConfig",
     "MBRLConfig",
@@ -123,6 +124,10 @@ class ModelConfig:
                          hidden=self.hidden, mlp_layers=self.mlp_layers, n_int=self.n_int)
 
 
+START_STATES = ("mpc", "student")
+"""The values of ``[trajopt] start_states``."""
+
+
 @dataclass(frozen=True)
 class TrajOptConfig:
     """MPC with box-DDP on the model, executed in simulation."""
@@ -140,7 +145,12 @@ class TrajOptConfig:
     iters_after: int = 9
     """DDP iterations of each later solve."""
     resample_fraction: float = 0.5
-    """From iteration 2 on: fraction of runs starting from an earlier TrajOpt state."""
+    """From iteration 2 on: fraction of runs starting from an earlier state (see ``start_states``)."""
+    start_states: str = "mpc"
+    """Where those starts come from: ``"mpc"`` (the paper) upright states of the earlier iterations'
+    MPC runs; ``"student"`` the previous iteration's policy driving the robot toward the run's own goal
+    in PyBullet for a random 1 .. replans x execute steps, so the teacher labels the states its student
+    reaches (DAgger-like; ``policy.mpc.student_starts``)."""
     start_joint_noise: float = 0.15
     """Std of the joint-angle noise added to resampled start states [rad]."""
     gait_amplitude: float = 0.0
@@ -244,6 +254,9 @@ class MBRLConfig:
             raise TrainConfigError("iterations must be at least 1")
         if self.trajopt.execute > self.trajopt.horizon:
             raise TrainConfigError("trajopt.execute must not exceed trajopt.horizon")
+        if self.trajopt.start_states not in START_STATES:
+            raise TrainConfigError(f"trajopt.start_states must be one of {', '.join(START_STATES)}, "
+                                   f"got {self.trajopt.start_states!r}")
 
 
 T = TypeVar("T")

@@ -26,7 +26,7 @@ from policy.goals import DEFAULT_LIMITS, GoalLimits, velocity_to_displacement
 from policy.mbrl_config import TrajOptConfig
 from policy.trajdata import TrajData
 
-__all__ = ["SeedFn", "PlanFn", "MPCResult", "run_mpc", "resample_starts", "shift_plan"]
+__all__ = ["SeedFn", "PlanFn", "MPCResult", "run_mpc", "resample_starts", "student_starts", "shift_plan"]
 
 SeedFn = Callable[[Tensor, Tensor], Tensor]
 """``(x0 [B, S], goal displacements [B, 3]) -> seed controls [T, B, A]``."""
@@ -61,10 +61,47 @@ def resample_starts(
     The body is moved back to the origin (x, y, yaw = 0, velocities rotated
     along); limb joint angles get N(0, joint_noise) noise, clipped to limits.
     """
-    design = earlier.design
     ok = np.argwhere(earlier.valid)
     pick = ok[rng.integers(len(ok), size=n)]
-    states = earlier.states[pick[:, 0], pick[:, 1] + 1].astype(float).copy()
+    return _perturbed(earlier.design, earlier.states[pick[:, 0], pick[:, 1] + 1], rng, joint_noise)
+
+
+def student_starts(
+    design: Design, controller: Callable[[list[np.ndarray], np.ndarray], np.ndarray],
+    goal_velocities: np.ndarray, steps: int, rng: np.random.Generator, joint_noise: float,
+) -> np.ndarray:
+    """Start states ``[n, S]`` where the student drove the robot: one per goal, from the policy's own run.
+
+    For each goal the policy (a :class:`policy.evaluate.Controller`, the action applied one step late
+    as in evaluation) drives ``design`` from the settled rest pose for ``steps`` steps in PyBullet; the
+    start is its state after a uniformly drawn number of steps in 1..``steps``, moved to the origin with
+    joint noise as in :func:`resample_starts`. So the MPC teacher labels the states its student reaches
+    (as DAgger does), pursuing the same goal. A row is NaN (start from rest) when the robot had
+    flipped by then.
+    """
+    from sim_backend.env import ModularEnv
+
+    stop = rng.integers(1, steps + 1, size=len(goal_velocities))
+    reached, upright = [], []
+    with ModularEnv(design) as env:
+        for goal, k in zip(np.asarray(goal_velocities, float), stop, strict=True):
+            states = observed = env.reset(seed=0)
+            flipped = False
+            for _ in range(int(k)):
+                result = env.step(controller(observed, goal))
+                observed, states = states, result.states
+                flipped = flipped or result.terminated
+            reached.append(env.flat_state())
+            upright.append(not flipped)
+    out = _perturbed(design, np.array(reached), rng, joint_noise)
+    out[~np.array(upright)] = np.nan
+    return out
+
+
+def _perturbed(design: Design, states: np.ndarray, rng: np.random.Generator, joint_noise: float) -> np.ndarray:
+    """Copies of flat ``states`` with the body moved to the origin and N(0, joint_noise) on limb joint angles."""
+    states = states.astype(float).copy()
+    n = len(states)
     offset = 0
     for m in design.modules:
         t = design.catalog[m.type]

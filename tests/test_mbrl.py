@@ -238,6 +238,9 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text("[model]\nnll_beta = 1.5\n")
     with pytest.raises(TrainConfigError, match=r"model\.nll_beta must lie in \[0, 1\], got 1\.5"):
         load_config(bad)
+    bad.write_text("[trajopt]\nstart_states = 'policy'\n")
+    with pytest.raises(TrainConfigError, match=r"trajopt\.start_states must be one of mpc, student, got 'policy'"):
+        load_config(bad)
     with pytest.raises(TrainConfigError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
     good = tmp_path / "good.toml"
@@ -271,6 +274,10 @@ def test_shipped_configs_load() -> None:
     assert gait_long == replace(gait, iterations=4, model=replace(gait.model, refit_steps=3000, refit_max_seconds=3000.0))
     strat = load_config(root / "cpu_beta_periodic_strat.toml")
     assert strat == replace(periodic, trajopt=replace(periodic.trajopt, stratified_goals=True))
+    runs48 = load_config(root / "cpu_beta_runs48.toml")
+    assert runs48 == replace(beta, trajopt=replace(beta.trajopt, runs_per_design=48))
+    student = load_config(root / "cpu_beta_runs48_student.toml")
+    assert student == replace(runs48, trajopt=replace(runs48.trajopt, start_states="student"))
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -15,7 +15,7 @@ from policy.evaluate import velocity_matching
 from policy.gnn import GNNConfig
 from policy.mbrl_config import TrajOptConfig
 from policy.model import DynamicsModel
-from policy.mpc import ddp_planner, resample_starts, run_mpc, shift_plan
+from policy.mpc import ddp_planner, resample_starts, run_mpc, shift_plan, student_starts
 from policy.train_model import ModelTrainer, TrainConfig, build_core
 from policy.trajdata import TrajData
 
@@ -39,6 +39,25 @@ def test_resampled_starts_sit_at_the_origin_with_noisy_joints_in_limits() -> Non
     np.testing.assert_allclose(starts[:, 6:8], np.tile([0.0, -1.0], (50, 1)), atol=1e-12)
     assert np.std(starts[:, 12]) > 0.1
     assert starts[:, 13].min() >= -np.pi / 4 and starts[:, 13].max() <= np.pi / 4
+
+
+def test_student_starts_are_where_the_controller_drove_each_goal_for_a_drawn_number_of_steps() -> None:
+    d = Design.from_name("wnwwnw")
+    goals = np.array([[0.2, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 1.0], [-0.2, 0.0, 0.0]])
+    seen: list[tuple[float, ...]] = []
+
+    def drive(module_states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+        seen.append(tuple(goal))
+        return np.ones(d.num_joints)  # every joint, wheels included, at full speed
+
+    starts = student_starts(d, drive, goals, 12, np.random.default_rng(3), joint_noise=0.0)
+    stops = np.random.default_rng(3).integers(1, 13, size=len(goals))  # the first draw: steps per goal
+    assert [seen.count(tuple(g)) for g in goals] == list(stops)  # each goal's own run, 1..12 steps long
+    assert starts.shape == (len(goals), sum(d.catalog[m.type].state_dim for m in d.modules))
+    assert np.isfinite(starts).all()
+    np.testing.assert_allclose(starts[:, [0, 1, 5]], 0.0, atol=1e-12)  # moved to the origin
+    moving = stops >= 4
+    assert moving.any() and (np.abs(starts[moving, 6:12]).max(axis=1) > 1e-2).all()  # it had got going
 
 
 @pytest.fixture(scope="module")
