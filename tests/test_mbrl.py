@@ -278,6 +278,9 @@ def test_shipped_configs_load() -> None:
     assert runs48 == replace(beta, trajopt=replace(beta.trajopt, runs_per_design=48))
     student = load_config(root / "cpu_beta_runs48_student.toml")
     assert student == replace(runs48, trajopt=replace(runs48.trajopt, start_states="student"))
+    for short, name in ((runs48, "cpu_beta_runs48_refit"), (student, "cpu_beta_runs48_student_refit")):
+        refit = replace(short.model, refit_steps=3000, refit_max_seconds=1500.0)
+        assert load_config(root / f"{name}.toml") == replace(short, iterations=3, model=refit)
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
