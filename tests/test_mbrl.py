@@ -215,6 +215,35 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
         run_from_config(config, run)
 
 
+def test_student_starts_drive_the_previous_iterations_policy(tmp_path: Path) -> None:
+    import torch
+
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import save_checkpoint
+    from policy.goals import sample_goal_velocities
+    from policy.mbrl import CheckpointPolicy, Loop
+    from policy.mpc import student_starts
+    from policy.policy_net import build_policy
+    from policy.rundir import RunDir
+
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY.replace("[trajopt]\n", "[trajopt]\nstart_states = \"student\"\n"))
+    cfg = load_config(config)
+    loop = Loop(cfg, RunDir(tmp_path / "run"), progress=False)
+    torch.manual_seed(0)
+    save_checkpoint(loop.policy_path(1), build_policy(DEFAULT_CATALOG, cfg.bc.gnn()), loop.policy_manifest(1))
+    goals = sample_goal_velocities(np.random.default_rng(1), cfg.trajopt.runs_per_design)
+    assert loop._starts(1, "wnwwnw", np.random.default_rng(0), goals) is None  # iteration 1: all from rest
+    starts = loop._starts(2, "wnwwnw", np.random.default_rng(0), goals)
+    assert starts is not None and starts.shape[0] == 3
+    assert np.isfinite(starts[:2]).all() and np.isnan(starts[2]).all()  # round(0.5 x 3) = 2 resampled, 1 from rest
+    d = Design.from_name("wnwwnw")
+    steps = cfg.trajopt.replans * cfg.trajopt.execute
+    expected = student_starts(d, CheckpointPolicy(loop.policy_path(1))(d), goals[:2], steps,
+                              np.random.default_rng(0), cfg.trajopt.start_joint_noise)
+    np.testing.assert_array_equal(starts[:2], expected)
+
+
 def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[model]\nhiden = 3\n")
