@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from modules_hw.design import Design
+from policy.evaluate import Controller
 from policy.goals import DEFAULT_LIMITS, GoalLimits, velocity_to_displacement
 from policy.mbrl_config import TrajOptConfig
 from policy.trajdata import TrajData
@@ -67,15 +68,14 @@ def resample_starts(
 
 
 def student_starts(
-    design: Design, controller: Callable[[list[np.ndarray], np.ndarray], np.ndarray],
-    goal_velocities: np.ndarray, steps: int, rng: np.random.Generator, joint_noise: float,
+    design: Design, controller: Controller, goal_velocities: np.ndarray, steps: int,
+    rng: np.random.Generator, joint_noise: float,
 ) -> np.ndarray:
     """Start states ``[n, S]`` where the student drove the robot: one per goal, from the policy's own run.
 
-    For each goal the policy (a :class:`policy.evaluate.Controller`, the action applied one step late
-    as in evaluation) drives ``design`` from the settled rest pose for ``steps`` steps in PyBullet; the
-    start is its state after a uniformly drawn number of steps in 1..``steps``, moved to the origin with
-    joint noise as in :func:`resample_starts`. So the MPC teacher labels the states its student reaches
+    For each goal the policy (the action applied one step late, as in evaluation) drives ``design``
+    in PyBullet from the settled rest pose for a uniformly drawn 1..``steps`` steps; the start is the
+    state it reached, moved to the origin with joint noise as in :func:`resample_starts`. So the MPC teacher labels the states its student reaches
     (as DAgger does), pursuing the same goal. A row is NaN (start from rest) when the robot had
     flipped by then.
     """
