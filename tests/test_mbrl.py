@@ -310,6 +310,12 @@ def test_shipped_configs_load() -> None:
     for short, name in ((runs48, "cpu_beta_runs48_refit"), (student, "cpu_beta_runs48_student_refit")):
         refit = replace(short.model, refit_steps=3000, refit_max_seconds=1500.0)
         assert load_config(root / f"{name}.toml") == replace(short, iterations=3, model=refit)
+    # the A/B test of the twelfth run's fourth iteration: a 3000-step refit, with and without walking data
+    runs48_refit = load_config(root / "cpu_beta_runs48_refit.toml")
+    long48 = load_config(root / "cpu_beta_runs48_long.toml")
+    assert long48 == replace(runs48_refit, iterations=4, model=replace(runs48_refit.model, refit_max_seconds=4200.0))
+    walking = replace(long48.collect, periodic_per_joint=8, gait_per_joint=8)
+    assert load_config(root / "cpu_beta_runs48_gait_long.toml") == replace(long48, collect=walking)
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
