@@ -75,9 +75,9 @@ def student_starts(
 
     For each goal the policy (the action applied one step late, as in evaluation) drives ``design``
     in PyBullet from the settled rest pose for a uniformly drawn 1..``steps`` steps; the start is the
-    state it reached, moved to the origin with joint noise as in :func:`resample_starts`. So the MPC teacher labels the states its student reaches
-    (as DAgger does), pursuing the same goal. A row is NaN (start from rest) when the robot had
-    flipped by then.
+    state it reached, moved to the origin with joint noise as in :func:`resample_starts`. So the MPC
+    teacher labels the states its student reaches (as DAgger does), pursuing the same goal. A row is NaN
+    (start from rest) when the robot had flipped by then.
     """
     from sim_backend.env import ModularEnv
 
