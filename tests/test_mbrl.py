@@ -315,7 +315,10 @@ def test_shipped_configs_load() -> None:
     long48 = load_config(root / "cpu_beta_runs48_long.toml")
     assert long48 == replace(runs48_refit, iterations=4, model=replace(runs48_refit.model, refit_max_seconds=4200.0))
     walking = replace(long48.collect, periodic_per_joint=8, gait_per_joint=8)
-    assert load_config(root / "cpu_beta_runs48_gait_long.toml") == replace(long48, collect=walking)
+    gait_long48 = load_config(root / "cpu_beta_runs48_gait_long.toml")
+    assert gait_long48 == replace(long48, collect=walking)
+    # its extension by a fifth iteration: the same refit again, on the same walking data
+    assert load_config(root / "cpu_beta_runs48_gait_long5.toml") == replace(gait_long48, iterations=5)
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
