@@ -1,9 +1,17 @@
-"""Evaluation results as CSV, a markdown table, JSON and a box plot of training vs transfer designs."""
+"""Evaluation results as CSV, a markdown table, JSON and a box plot of training vs transfer designs.
+
+Saved evaluations (``eval.csv``) of several policies can be set side by side,
+a table of the set means and a box plot like the paper's figure::
+
+    python -m policy.eval_report --png docs/cmp.png gnn=runs/r/final/eval.csv hc-mlp=runs/r/baselines/hc-mlp-eval/eval.csv
+"""
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,7 +23,8 @@ from policy.evaluate import DesignResult
 from policy.goals import TEST_GOAL_NAMES
 from policy.rundir import atomic_path, atomic_write_text
 
-__all__ = ["set_means", "to_json", "to_csv", "to_markdown", "box_plot", "write_all"]
+__all__ = ["set_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare_table", "box_plot", "write_all",
+           "main"]
 
 REFERENCE = {"train": "0.66-0.71", "transfer": "0.59-0.61", "llllll": "0.73", "wnwwnw": "0.80"}
 """The authors' reference results (PAPER_FACTS.md)."""
@@ -57,6 +66,27 @@ def to_csv(results: Sequence[DesignResult]) -> str:
     return buf.getvalue()
 
 
+def from_csv(text: str, source: str = "eval.csv") -> list[DesignResult]:
+    """Read back what :func:`to_csv` wrote (values as written, to 4 decimals)."""
+    rows = list(csv.reader(io.StringIO(text)))
+    header = ["design", "set", "mean", *TEST_GOAL_NAMES, "flipped"]
+    if not rows or rows[0] != header:
+        raise ValueError(f"{source}: not an evaluation CSV (expected the header {','.join(header)})")
+    out = []
+    for n, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise ValueError(f"{source}, line {n}: {len(row)} fields, expected {len(header)}")
+        try:
+            per_goal = tuple(float(v) for v in row[3:3 + len(TEST_GOAL_NAMES)])
+            flipped = int(row[-1])
+        except ValueError as e:
+            raise ValueError(f"{source}, line {n}: {e}") from None
+        if not all(math.isfinite(v) for v in per_goal):
+            raise ValueError(f"{source}, line {n}: non-finite metric for {row[0]}")
+        out.append(DesignResult(row[0], per_goal, flipped))
+    return out
+
+
 def to_markdown(results: Sequence[DesignResult], max_rows: int = 200) -> str:
     """A summary table of the sets, then one row per design."""
     means = set_means(results)
@@ -70,6 +100,25 @@ def to_markdown(results: Sequence[DesignResult], max_rows: int = 200) -> str:
     for r in sorted(results, key=lambda r: (r.design not in train, -r.mean))[:max_rows]:
         cells = " | ".join(f"{v:.2f}" for v in r.per_goal)
         lines.append(f"| {r.design} | {'train' if r.design in train else 'transfer'} | {r.mean:.3f} | {cells} | {r.flipped} |")
+    return "\n".join(lines) + "\n"
+
+
+def compare_table(results_by_policy: Mapping[str, Sequence[DesignResult]]) -> str:
+    """One row per policy: set means, transfer designs above 0, the worst one, the hexapod, the car, flips."""
+    lines = ["| policy | training designs | transfer designs | transfer above 0 | worst transfer | llllll | wnwwnw "
+             "| flipped runs |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+
+    def cell(v: float | None) -> str:
+        return "" if v is None else f"{v:.3f}"
+
+    for policy, results in results_by_policy.items():
+        sets, by_name = _split(results), {r.design: r.mean for r in results}
+        means = set_means(results)
+        transfer = [r.mean for r in sets["transfer"]]
+        above = f"{sum(v > 0 for v in transfer)} of {len(transfer)}" if transfer else ""
+        lines.append(f"| {policy} | {cell(means.get('train'))} | {cell(means.get('transfer'))} | {above} "
+                     f"| {cell(min(transfer, default=None))} | {cell(by_name.get('llllll'))} "
+                     f"| {cell(by_name.get('wnwwnw'))} | {sum(r.flipped for r in results)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -107,3 +156,31 @@ def write_all(results: Sequence[DesignResult], out: Path, label: str = "gnn") ->
     atomic_write_text(paths["md"], to_markdown(results))
     box_plot({label: results}, paths["png"])
     return paths
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="set saved evaluations (eval.csv) side by side: a table and a box plot")
+    p.add_argument("evals", nargs="+", metavar="LABEL=CSV", help="a policy's label and its eval.csv")
+    p.add_argument("--png", type=Path, default=None, help="write the box plot here")
+    args = p.parse_args(argv)
+    by_policy: dict[str, list[DesignResult]] = {}
+    for item in args.evals:
+        label, sep, file = item.partition("=")
+        if not sep or not label or not file:
+            p.error(f"{item!r}: expected LABEL=CSV")
+        path = Path(file)
+        if not path.is_file():
+            p.error(f"{path}: no such file")
+        try:
+            by_policy[label] = from_csv(path.read_text(), str(path))
+        except ValueError as e:
+            p.error(str(e))
+    print(compare_table(by_policy), end="")
+    if args.png is not None:
+        box_plot(by_policy, args.png)
+        print(f"wrote {args.png}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

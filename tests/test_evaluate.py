@@ -96,6 +96,31 @@ def test_workers_give_the_same_results_and_reports(tmp_path: Path) -> None:
     assert "| train | 1 |" in paths["md"].read_text() and "| transfer | 1 |" in paths["md"].read_text()
     rows = paths["csv"].read_text().splitlines()
     assert rows[0].startswith("design,set,mean,+x") and len(rows) == 3
+    back = eval_report.from_csv(paths["csv"].read_text())
+    assert [r.design for r in back] == names and [r.flipped for r in back] == [r.flipped for r in serial]
+    np.testing.assert_allclose([r.per_goal for r in back], [r.per_goal for r in serial], atol=5e-5)
+
+
+def test_compare_reads_saved_evaluations_and_rejects_bad_ones(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a = [DesignResult("llllll", (0.5,) * 6, 0), DesignResult("lllllw", (0.2, -0.1, 0.3, 0.3, 0.3, 0.3), 1),
+         DesignResult("wlllll", (0.1,) * 6, 0)]
+    b = [DesignResult("llllll", (0.3,) * 6, 2), DesignResult("wnwwnw", (0.8,) * 6, 0)]
+    (tmp_path / "a.csv").write_text(eval_report.to_csv(a))
+    (tmp_path / "b.csv").write_text(eval_report.to_csv(b))
+    png = tmp_path / "cmp.png"
+    assert eval_report.main([f"gnn={tmp_path / 'a.csv'}", f"mlp={tmp_path / 'b.csv'}", "--png", str(png)]) == 0
+    rows = {line.split(" | ")[0].strip("| "): line for line in capsys.readouterr().out.splitlines()}
+    assert rows["gnn"].startswith("| gnn | 0.500 | 0.158 | 2 of 2 | 0.100 | 0.500 |") and rows["gnn"].endswith("| 1 |")
+    assert rows["mlp"].startswith("| mlp | 0.550 |  |  |  | 0.300 | 0.800 | 2 |")
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    bad = tmp_path / "bad.csv"
+    bad.write_text(eval_report.to_csv(a).replace("0.1000", "nan", 1))
+    with pytest.raises(SystemExit):
+        eval_report.main([f"x={bad}"])
+    assert "non-finite metric for" in capsys.readouterr().err
+    bad.write_text("design,mean\nllllll,0.5\n")
+    with pytest.raises(ValueError, match="not an evaluation CSV"):
+        eval_report.from_csv(bad.read_text(), "bad.csv")
 
 
 def test_set_means_split_training_and_transfer() -> None:
