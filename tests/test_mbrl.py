@@ -317,8 +317,9 @@ def test_shipped_configs_load() -> None:
     walking = replace(long48.collect, periodic_per_joint=8, gait_per_joint=8)
     gait_long48 = load_config(root / "cpu_beta_runs48_gait_long.toml")
     assert gait_long48 == replace(long48, collect=walking)
-    # its extension by a fifth iteration: the same refit again, on the same walking data
-    assert load_config(root / "cpu_beta_runs48_gait_long5.toml") == replace(gait_long48, iterations=5)
+    # its extensions by a fifth and a sixth iteration: the same refit again, on the same walking data
+    for n in (5, 6):
+        assert load_config(root / f"cpu_beta_runs48_gait_long{n}.toml") == replace(gait_long48, iterations=n)
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
