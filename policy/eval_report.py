@@ -29,6 +29,9 @@ __all__ = ["set_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare
 REFERENCE = {"train": "0.66-0.71", "transfer": "0.59-0.61", "llllll": "0.73", "wnwwnw": "0.80"}
 """The authors' reference results (PAPER_FACTS.md)."""
 
+CSV_HEADER = ("design", "set", "mean", *TEST_GOAL_NAMES, "flipped")
+"""The columns of ``eval.csv`` (:func:`to_csv`, :func:`from_csv`)."""
+
 
 def _split(results: Sequence[DesignResult]) -> dict[str, list[DesignResult]]:
     train = set(training_designs())
@@ -58,7 +61,7 @@ def to_json(results: Sequence[DesignResult]) -> dict[str, Any]:
 def to_csv(results: Sequence[DesignResult]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["design", "set", "mean", *TEST_GOAL_NAMES, "flipped"])
+    w.writerow(CSV_HEADER)
     train = set(training_designs())
     for r in results:
         w.writerow([r.design, "train" if r.design in train else "transfer", f"{r.mean:.4f}",
@@ -69,7 +72,7 @@ def to_csv(results: Sequence[DesignResult]) -> str:
 def from_csv(text: str, source: str = "eval.csv") -> list[DesignResult]:
     """Read back what :func:`to_csv` wrote (values as written, to 4 decimals)."""
     rows = list(csv.reader(io.StringIO(text)))
-    header = ["design", "set", "mean", *TEST_GOAL_NAMES, "flipped"]
+    header = list(CSV_HEADER)
     if not rows or rows[0] != header:
         raise ValueError(f"{source}: not an evaluation CSV (expected the header {','.join(header)})")
     out = []
