@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import shutil
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
@@ -50,7 +49,9 @@ from policy.mbrl_config import (
     TrajOptConfig,
     config_from_dict,
     config_to_dict,
+    dump_toml,
     load_config,
+    resolve_toml,
 )
 from policy.mbrl_model import fit_model
 from policy.policy_net import build_policy
@@ -306,6 +307,16 @@ def finalise(run_dir: Path, cfg: MBRLConfig, progress: bool = True, designs: str
     return {"best_iteration": best, **{f"final_metric_{k}": v for k, v in eval_report.set_means(results).items()}}
 
 
+def resolved_config_text(config_path: Path) -> str:
+    """``config_path`` as one self-contained TOML file, its ``base`` chain merged in (``RUN/config.toml``)."""
+    data, chain = resolve_toml(config_path)
+    if len(chain) == 1:
+        return Path(config_path).read_text()  # kept as written, comments included
+    header = (f"{config_path}, resolved: its settings merged over those of "
+              f"{' <- '.join(str(c) for c in chain[1:])}.\nKeys: policy/mbrl_config.py.")
+    return dump_toml(data, header)
+
+
 def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None) -> int:
     """``robotd train --config FILE --run DIR``: run or resume the whole loop; returns an exit code.
 
@@ -335,7 +346,7 @@ def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None
             first = next((i for i in range(1, cfg.iterations + 1) if not run.done(f"eval_{i}")), cfg.iterations)
             _record_changes(run, first, before, after, cores)
     atomic_write_text(stored, current)
-    shutil.copyfile(config_path, run.path / "config.toml")
+    atomic_write_text(run.path / "config.toml", resolved_config_text(config_path))
     configure_torch(cfg.threads)
     run.log(f"run {run_dir} with {config_path}: {len(cfg.designs)} designs, {cfg.iterations} iterations")
     summary = Loop(cfg, run, progress=sys.stderr.isatty() or True).execute()

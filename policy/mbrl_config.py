@@ -4,6 +4,13 @@ A TOML file with top-level keys of :class:`MBRLConfig` and one table per
 section (``[collect]``, ``[model]``, ``[trajopt]``, ``[bc]``, ``[eval]``).
 Every key is optional (defaults are the paper's numbers where it gives
 them); unknown keys are errors, so a typo never goes unnoticed.
+
+A config may start from another: a top-level ``base = "other.toml"`` (a
+path relative to the file) takes every setting of that file, and the keys
+given beside it replace the base's one by one (within a table, key by key).
+Bases may have bases; :func:`resolve_toml` gives the merged settings and
+:func:`dump_toml` writes them as one self-contained file (the run directory
+keeps that one as ``RUN/config.toml``).
 ``configs/paper.toml`` holds the paper's sizes, ``configs/cpu.toml`` a run
 that fits about an hour on two CPU cores.
 """
@@ -11,6 +18,7 @@ that fits about an hour on two CPU cores.
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +38,8 @@ __all__ = [
     "EvalConfig",
     "MBRLConfig",
     "load_config",
+    "resolve_toml",
+    "dump_toml",
     "config_to_dict",
 ]
 
@@ -290,18 +300,87 @@ def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
     return cls(**kwargs)
 
 
-def load_config(path: Path) -> MBRLConfig:
-    """Read and validate a training config; raise TrainConfigError naming the problem."""
+def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        data = tomllib.loads(Path(path).read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise TrainConfigError(f"config file {path} does not exist; see configs/cpu.toml") from None
     except tomllib.TOMLDecodeError as exc:
         raise TrainConfigError(f"config file {path} is not valid TOML: {exc}") from None
+
+
+def resolve_toml(path: Path) -> tuple[dict[str, Any], list[Path]]:
+    """The settings of a config file with its ``base`` chain merged in, and the chain (the file first).
+
+    Raises TrainConfigError for a missing or malformed file anywhere in the chain, a ``base`` that is not
+    a string, or a cycle.
+    """
+    chain: list[Path] = []
+    layers: list[dict[str, Any]] = []
+    current = Path(path)
+    while True:
+        if current.resolve() in [c.resolve() for c in chain]:
+            names = " -> ".join(str(c) for c in [*chain, current])
+            raise TrainConfigError(f"config bases form a cycle: {names}")
+        data = _read_toml(current)
+        chain.append(current)
+        layers.append(data)
+        base = data.pop("base", None)
+        if base is None:
+            break
+        if not isinstance(base, str) or not base:
+            raise TrainConfigError(f"{current}: base must be the path of another config file, got {base!r}")
+        target = current.parent / base
+        if not target.is_file():
+            raise TrainConfigError(f"{current}: base {base!r} does not exist (looked for {target})")
+        current = target
+    merged: dict[str, Any] = {}
+    for layer in reversed(layers):  # the farthest base first, the file itself last
+        for key, value in layer.items():
+            if isinstance(value, dict) and isinstance(merged.get(key), dict):
+                merged[key] = {**merged[key], **value}
+            else:
+                merged[key] = value
+    return merged, chain
+
+
+def _toml_value(value: Any, where: str) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)  # 0.5, 1e-05, inf and nan are all TOML floats
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a TOML basic string
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v, where) for v in value) + "]"
+    raise TrainConfigError(f"{where}: cannot write {value!r} to TOML")
+
+
+def dump_toml(data: dict[str, Any], header: str = "") -> str:
+    """TOML text for settings of the shape configs have (top-level values, then one level of tables)."""
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    tables = {k: v for k, v in data.items() if isinstance(v, dict)}
+    lines += [f"{k} = {_toml_value(v, k)}" for k, v in data.items() if k not in tables]
+    for name, table in tables.items():
+        lines += ["", f"[{name}]"]
+        for k, v in table.items():
+            if isinstance(v, dict):
+                raise TrainConfigError(f"[{name}] {k}: nested tables are not config settings")
+            lines.append(f"{k} = {_toml_value(v, f'[{name}] {k}')}")
+    return "\n".join(lines) + "\n"
+
+
+def load_config(path: Path) -> MBRLConfig:
+    """Read and validate a training config (its ``base`` chain merged in); raise TrainConfigError naming
+    the problem."""
+    data, chain = resolve_toml(Path(path))
+    where = str(path) if len(chain) == 1 else f"{path} (with bases {', '.join(str(c) for c in chain[1:])})"
     try:
-        return _build(MBRLConfig, data, str(path))
+        return _build(MBRLConfig, data, where)
     except DesignError as exc:
-        raise TrainConfigError(f"{path}: {exc}") from None
+        raise TrainConfigError(f"{where}: {exc}") from None
 
 
 def config_from_dict(data: dict[str, Any], where: str) -> MBRLConfig:

@@ -104,13 +104,18 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
 
     # the finished run goes on for a second iteration when its config asks for one more, here with
     # the beta-NLL loss for the refit, and periodic and gait rollouts beside the splines (settings an extension
-    # may change)
-    config.write_text(TINY.replace("val_windows = 20", "val_windows = 20\nnll_beta = 1.0")
-                      .replace("workers = 1\n", "workers = 1\nperiodic_per_joint = 1\ngait_per_joint = 1\n", 1))
+    # may change), written as a config on top of the first one (base = ...)
+    more = tmp_path / "more.toml"
+    more.write_text('base = "tiny.toml"\niterations = 2\n\n[collect]\nperiodic_per_joint = 1\ngait_per_joint = 1\n'
+                    "\n[model]\nnll_beta = 1.0\n")
     assert not (run / "data" / "periodic").exists() and not (run / "data" / "gait").exists()
-    third = _train(config, run)
+    third = _train(more, run)
     out, _ = third.communicate(timeout=240)
     assert third.returncode == 0, out
+    # the run directory keeps the merged config as one file that needs no base
+    kept = (run / "config.toml").read_text()
+    assert "base =" not in kept and "more.toml, resolved" in kept
+    assert load_config(run / "config.toml") == load_config(more)
     log = (run / "train.log").read_text()
     assert "extending the run from 1 to 2 iterations" in log
     assert ("from iteration 2 on: collect.gait_per_joint 0 -> 1, collect.periodic_per_joint 0 -> 1, "
@@ -277,7 +282,50 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     assert load_config(good).collect.knot_every == (3,)
 
 
-def test_shipped_configs_load() -> None:
+def test_a_config_may_start_from_a_base(tmp_path: Path) -> None:
+    from policy.mbrl_config import dump_toml, resolve_toml
+
+    (tmp_path / "sub").mkdir()
+    base = tmp_path / "base.toml"
+    base.write_text(TINY)
+    mid = tmp_path / "sub" / "mid.toml"  # a base's path is relative to the file that names it
+    mid.write_text('base = "../base.toml"\nseed = 3\n\n[model]\nhidden = 40\n')
+    top = tmp_path / "top.toml"
+    top.write_text('base = "sub/mid.toml"\n\n[model]\nrefit_steps = 11\n')
+    plain = load_config(base)
+    cfg = load_config(top)
+    # a table merges key by key: the model keeps the base's other settings
+    assert cfg == replace(plain, seed=3, model=replace(plain.model, hidden=40, refit_steps=11))
+    data, chain = resolve_toml(top)
+    assert chain == [top, mid, mid.parent / "../base.toml"] and "base" not in data
+    # the merged settings written out load to the same config
+    flat = tmp_path / "flat.toml"
+    flat.write_text(dump_toml(data, "header line\nsecond line"))
+    assert flat.read_text().startswith("# header line\n# second line\n")
+    assert load_config(flat) == cfg
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('base = "nowhere.toml"\n')
+    with pytest.raises(TrainConfigError, match=r"bad\.toml: base 'nowhere\.toml' does not exist"):
+        load_config(bad)
+    bad.write_text("base = 3\n")
+    with pytest.raises(TrainConfigError, match="base must be the path of another config file, got 3"):
+        load_config(bad)
+    loop = tmp_path / "loop.toml"
+    loop.write_text('base = "bad.toml"\n')
+    bad.write_text('base = "loop.toml"\n')
+    with pytest.raises(TrainConfigError, match=r"cycle: .*bad\.toml -> .*loop\.toml -> .*bad\.toml"):
+        load_config(bad)
+    # an error in a base names the file and its bases
+    bad.write_text('base = "sub/mid.toml"\n\n[model]\nhiden = 3\n')
+    with pytest.raises(TrainConfigError, match=r"bad\.toml \(with bases .*mid\.toml, .*base\.toml\).*hiden"):
+        load_config(bad)
+    mid.write_text('base = "../base.toml"\n[model\n')
+    with pytest.raises(TrainConfigError, match=r"mid\.toml is not valid TOML"):
+        load_config(top)
+
+
+def test_shipped_configs_load(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[1] / "configs"
     paper, cpu = load_config(root / "paper.toml"), load_config(root / "cpu.toml")
     assert paper.iterations == 3 and paper.model.first_steps == 10000 and paper.bc.steps == 7000
@@ -320,6 +368,14 @@ def test_shipped_configs_load() -> None:
     # its extensions by a fifth and a sixth iteration: the same refit again, on the same walking data
     for n in (5, 6):
         assert load_config(root / f"cpu_beta_runs48_gait_long{n}.toml") == replace(gait_long48, iterations=n)
+    # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
+    from policy.mbrl import resolved_config_text
+
+    for path in sorted(root.glob("*.toml")):
+        if path.name != "robot.example.toml":
+            flat = tmp_path / path.name
+            flat.write_text(resolved_config_text(path))
+            assert "base =" not in flat.read_text() and load_config(flat) == load_config(path), path.name
 
 
 def test_model_fit_resumes_mid_stage_to_the_same_weights(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
