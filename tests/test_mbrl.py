@@ -365,8 +365,8 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     walking = replace(long48.collect, periodic_per_joint=8, gait_per_joint=8)
     gait_long48 = load_config(root / "cpu_beta_runs48_gait_long.toml")
     assert gait_long48 == replace(long48, collect=walking)
-    # its extensions by a fifth and a sixth iteration: the same refit again, on the same walking data
-    for n in (5, 6):
+    # its extensions by a fifth, a sixth and a seventh iteration: the same refit again, on the same walking data
+    for n in (5, 6, 7):
         assert load_config(root / f"cpu_beta_runs48_gait_long{n}.toml") == replace(gait_long48, iterations=n)
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
     from policy.mbrl import resolved_config_text
