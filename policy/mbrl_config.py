@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import textwrap
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -360,8 +361,10 @@ def _toml_value(value: Any, where: str) -> str:
 
 def dump_toml(data: dict[str, Any], header: str = "") -> str:
     """TOML text for settings of the shape configs have (top-level values, then one level of tables)."""
-    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    lines = [f"# {part}" for line in header.splitlines() for part in textwrap.wrap(line, 76) or [""]]
     tables = {k: v for k, v in data.items() if isinstance(v, dict)}
+    if lines:
+        lines.append("")
     lines += [f"{k} = {_toml_value(v, k)}" for k, v in data.items() if k not in tables]
     for name, table in tables.items():
         lines += ["", f"[{name}]"]

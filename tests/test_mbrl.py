@@ -114,7 +114,7 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert third.returncode == 0, out
     # the run directory keeps the merged config as one file that needs no base
     kept = (run / "config.toml").read_text()
-    assert "base =" not in kept and "more.toml, resolved" in kept
+    assert "base =" not in kept and "resolved" in kept and "more.toml" in kept
     assert load_config(run / "config.toml") == load_config(more)
     log = (run / "train.log").read_text()
     assert "extending the run from 1 to 2 iterations" in log
@@ -282,7 +282,7 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     assert load_config(good).collect.knot_every == (3,)
 
 
-def test_a_config_may_start_from_a_base(tmp_path: Path) -> None:
+def test_a_config_may_start_from_a_base(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from policy.mbrl_config import dump_toml, resolve_toml
 
     (tmp_path / "sub").mkdir()
@@ -304,7 +304,19 @@ def test_a_config_may_start_from_a_base(tmp_path: Path) -> None:
     assert flat.read_text().startswith("# header line\n# second line\n")
     assert load_config(flat) == cfg
 
+    # robotd train --print-config shows the same merged settings, and refuses a bad file by name
+    from robotd.cli import main
+
+    assert main(["train", "--config", str(top), "--print-config"]) == 0
+    printed = tmp_path / "printed.toml"
+    printed.write_text(capsys.readouterr().out)
+    text = printed.read_text()
+    assert text.startswith("# ") and "resolved" in text and "top.toml" in text and load_config(printed) == cfg
+
     bad = tmp_path / "bad.toml"
+    bad.write_text('[model]\nhiden = 3\n')
+    assert main(["train", "--config", str(bad), "--print-config"]) == 2
+    assert "unknown key(s) hiden" in capsys.readouterr().err
     bad.write_text('base = "nowhere.toml"\n')
     with pytest.raises(TrainConfigError, match=r"bad\.toml: base 'nowhere\.toml' does not exist"):
         load_config(bad)

@@ -6,6 +6,8 @@
 - ``robotd train --config FILE --run DIR`` runs the model-based RL loop
   (``policy.mbrl``) described by a TOML file into a run directory;
   ``--threads N`` overrides the config's ``threads`` (a resume may change it).
+- ``robotd train --config FILE --print-config`` prints FILE's settings with
+  its ``base`` chain merged in (what ``RUN/config.toml`` will hold) and exits.
 """
 
 from __future__ import annotations
@@ -45,11 +47,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the final validation as JSON")
     p.add_argument("--config", type=Path, help="MBRL config file (TOML); with --run")
     p.add_argument("--run", type=Path, help="MBRL run directory; with --config")
+    p.add_argument("--print-config", action="store_true",
+                   help="with --config: print its settings, bases merged in, and exit")
 
 
 def run(args: argparse.Namespace) -> int:
     from robotd.errors import ConfigError
 
+    if args.print_config:
+        if args.config is None:
+            raise ConfigError("--print-config needs --config FILE")
+        return _print_config(args.config)
     if args.config is not None or args.run is not None:
         if args.config is None or args.run is None or args.stage is not None:
             raise ConfigError("the MBRL loop needs both --config FILE and --run DIR (and no --stage)")
@@ -76,6 +84,15 @@ def _run_mbrl(config: Path, run_dir: Path, threads: int | None = None) -> int:
     if not config.is_file():
         raise ConfigError(f"config file {config} does not exist")
     return int(mbrl.run_from_config(config, run_dir, threads=threads))
+
+
+def _print_config(config: Path) -> int:
+    from policy.mbrl import resolved_config_text
+    from policy.mbrl_config import load_config
+
+    load_config(config)  # validates every key first, naming the problem
+    print(resolved_config_text(config), end="")
+    return 0
 
 
 def _run_model(args: argparse.Namespace) -> int:
