@@ -6,12 +6,12 @@ and the bus, as the sim backend rebuilds its world without it.
 The sim demo runs in lock-step (deterministic); the CAN demo is paced to the wall clock through
 emulated drives, so its body velocities vary from run to run. What must match exactly is compared
 exactly (designs per segment, the design / state events, no fault); body velocities are compared
-per axis with tolerances set from the measured spread. With the policy shipped on 17 Dec 2026,
-whose legs walk a little, the body's velocity over a 1-s segment depends on when the commands
-land: four CAN runs on the 2-core machine (one beside a test run) differed from the sim run by at
-most 0.058 m/s in vx, vy (0.013 with the earlier policies), 0.055 rad/s in wz and 0.05 in the
-metric. The tolerances below leave about 2x / 4x / 2x margin on those; a CAN path that did not
-move the robot would miss the -y segment's vy of about -0.16 m/s.
+per axis with tolerances set from the measured spread. With the policy shipped on 17 Dec 2026
+(runs48G6), whose legs walk, the body's velocity over a 1-s segment depends on when the commands
+land: six CAN runs on the 2-core machine (`python bench/can_vs_sim.py`, beside a training run and
+an evaluation) differed from the sim run by at most 0.078 m/s in vx, vy (0.058 with the policy
+before, 0.013 with earlier ones), 0.186 rad/s in wz and 0.04 in the metric. The tolerances below leave about 2x margin on those. A
+CAN path that did not move the robot would miss the metric by about 0.43 (the sim run's).
 """
 
 from __future__ import annotations
@@ -28,12 +28,12 @@ import pytest
 from modules_hw import odrive as od
 
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
-TOL_TRANSLATION = 0.12
-"""m/s, per vx / vy component (measured spread 0.058)."""
-TOL_YAW = 0.2
-"""rad/s, wz (measured spread 0.055; the goal's yaw rate is 0.825)."""
+TOL_TRANSLATION = 0.15
+"""m/s, per vx / vy component (measured spread 0.078)."""
+TOL_YAW = 0.35
+"""rad/s, wz (measured spread 0.186; the goal's yaw rate is 0.825)."""
 TOL_METRIC = 0.1
-"""Velocity-matching metric (measured spread 0.05)."""
+"""Velocity-matching metric (measured spread 0.04)."""
 ORDERED_KINDS = ("design", "state", "fault")
 """Events whose order is the design sequence."""
 UNORDERED_KINDS = ("module_joined", "module_left")
