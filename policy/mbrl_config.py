@@ -4,6 +4,8 @@ A TOML file with top-level keys of :class:`MBRLConfig` and one table per
 section (``[collect]``, ``[model]``, ``[trajopt]``, ``[bc]``, ``[eval]``).
 Every key is optional (defaults are the paper's numbers where it gives
 them); unknown keys are errors, so a typo never goes unnoticed.
+``configs/paper.toml`` holds the paper's sizes, ``configs/cpu.toml`` a run
+that fits about an hour on two CPU cores.
 
 A config may start from another: a top-level ``base = "other.toml"`` (a
 path relative to the file) takes every setting of that file, and the keys
@@ -11,8 +13,6 @@ given beside it replace the base's one by one (within a table, key by key).
 Bases may have bases; :func:`resolve_toml` gives the merged settings and
 :func:`dump_toml` writes them as one self-contained file (the run directory
 keeps that one as ``RUN/config.toml``).
-``configs/paper.toml`` holds the paper's sizes, ``configs/cpu.toml`` a run
-that fits about an hour on two CPU cores.
 """
 
 from __future__ import annotations
