@@ -197,6 +197,15 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
     assert check_resume(stored, periodic, tmp_path) == (2, ["collect.periodic_per_joint"])
     gait = {**stored, "iterations": 3, "collect": {**stored["collect"], "gait_per_joint": 2}}
     assert check_resume(stored, gait, tmp_path) == (2, ["collect.gait_per_joint"])
+    # ... and the MPC runs per design and the cloning budget of the iterations to come
+    budget = {**stored, "trajopt": {**stored["trajopt"], "runs_per_design": stored["trajopt"]["runs_per_design"] + 1},
+              "bc": {**stored["bc"], "steps": 40, "max_seconds": 5.0}}
+    with pytest.raises(TrainConfigError, match=r"differs in: bc\.max_seconds, bc\.steps, trajopt\.runs_per_design\)"):
+        check_resume(stored, budget, tmp_path)  # not an extension
+    assert check_resume(stored, {**budget, "iterations": 3}, tmp_path) == (
+        2, ["bc.max_seconds", "bc.steps", "trajopt.runs_per_design"])
+    with pytest.raises(TrainConfigError, match=r"differs in: bc\.lr\)"):
+        check_resume(stored, {**budget, "iterations": 3, "bc": {**budget["bc"], "lr": 0.1}}, tmp_path)
     with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
         check_resume(stored, {**stored, "iterations": 3, "model": {**stored["model"], "hidden": 8}}, tmp_path)
     # any resume may change how the work is spread over the cores, and that alone
@@ -380,6 +389,11 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     # its extensions by a fifth, a sixth and a seventh iteration: the same refit again, on the same walking data
     for n in (5, 6, 7):
         assert load_config(root / f"cpu_beta_runs48_gait_long{n}.toml") == replace(gait_long48, iterations=n)
+    # and an eighth that spends its time on the teacher's runs: a short refit, 3x the MPC runs, longer cloning
+    assert load_config(root / "cpu_beta_runs48_gait_long8.toml") == replace(
+        gait_long48, iterations=8, model=replace(gait_long48.model, refit_steps=1000),
+        trajopt=replace(gait_long48.trajopt, runs_per_design=144),
+        bc=replace(gait_long48.bc, steps=12000, max_seconds=1200.0))
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
     from policy.mbrl import resolved_config_text
 
