@@ -383,6 +383,7 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     runs48_refit = load_config(root / "cpu_beta_runs48_refit.toml")
     long48 = load_config(root / "cpu_beta_runs48_long.toml")
     assert long48 == replace(runs48_refit, iterations=4, model=replace(runs48_refit.model, refit_max_seconds=4200.0))
+    assert load_config(root / "cpu_beta_runs48_long5.toml") == replace(long48, iterations=5)  # its fifth iteration
     walking = replace(long48.collect, periodic_per_joint=8, gait_per_joint=8)
     gait_long48 = load_config(root / "cpu_beta_runs48_gait_long.toml")
     assert gait_long48 == replace(long48, collect=walking)
