@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import sys
+from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -163,7 +164,8 @@ class Loop:
         else:
             ctx = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                outs = list(self._bar(list(pool.map(_trajopt_design, tasks)), f"trajopt {i}"))
+                # pool.map yields each design's result in order as it is ready: the bar moves as they finish
+                outs = list(self._bar(pool.map(_trajopt_design, tasks), f"trajopt {i}", total=len(tasks)))
         scores = [v for o in outs for v in o["scores"]]
         clock = {k: sum(o["seconds"].get(k, 0.0) for o in outs) for k in outs[0]["seconds"]}
         return {"mpc_metric": float(np.mean(scores)), "plan_cost": float(np.mean([o["cost"] for o in outs])),
@@ -222,10 +224,10 @@ class Loop:
         self.run.append_metrics(row)
         return {f"policy_metric_{k}": v for k, v in means.items()}
 
-    def _bar(self, items: list[Any], desc: str) -> Any:
+    def _bar(self, items: Iterable[Any], desc: str, total: int | None = None) -> Any:
         from tqdm import tqdm
 
-        return tqdm(items, desc=desc, unit="design", disable=not self.progress)
+        return tqdm(items, desc=desc, unit="design", total=total, disable=not self.progress)
 
 
 @dataclass(frozen=True)
