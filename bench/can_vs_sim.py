@@ -1,8 +1,9 @@
 """How far the CAN demo's body velocities land from the sim demo's: the spread behind tests/test_can_demo.py.
 
-    python bench/can_vs_sim.py [RUNS]
+    python bench/can_vs_sim.py [RUNS [SEGMENT_SECONDS]]
 
-Runs ``robotd demo --json --hotplug --segment-seconds 1`` once with the sim
+Runs ``robotd demo --json --hotplug --segment-seconds S`` (default 2, as
+tests/test_can_demo.py does) once with the sim
 backend (lock-step, deterministic) and RUNS times (default 3) with the CAN
 backend (emulated drives, paced to the wall clock), and prints per CAN run
 the largest per-segment differences in vx, vy, wz and the metric, then the
@@ -18,11 +19,12 @@ import sys
 import tempfile
 from typing import Any
 
-DEMO = [sys.executable, "-m", "robotd.cli", "demo", "--json", "--hotplug", "--segment-seconds", "1", "--no-rerun-save"]
+DEMO = [sys.executable, "-m", "robotd.cli", "demo", "--json", "--hotplug", "--no-rerun-save"]
 
 
-def demo(backend: str, cwd: str) -> dict[str, Any]:
-    out = subprocess.run([*DEMO, "--backend", backend], capture_output=True, text=True, timeout=300, cwd=cwd)
+def demo(backend: str, cwd: str, segment_seconds: float) -> dict[str, Any]:
+    out = subprocess.run([*DEMO, "--backend", backend, "--segment-seconds", str(segment_seconds)],
+                         capture_output=True, text=True, timeout=300, cwd=cwd)
     if out.returncode != 0:
         raise SystemExit(f"robotd demo --backend {backend} failed:\n{out.stderr[-2000:]}")
     result: dict[str, Any] = json.loads(out.stdout)
@@ -31,13 +33,14 @@ def demo(backend: str, cwd: str) -> dict[str, Any]:
 
 def main() -> None:
     runs = int(sys.argv[1]) if len(sys.argv) > 1 else 3
+    segment_seconds = float(sys.argv[2]) if len(sys.argv) > 2 else 2.0
     with tempfile.TemporaryDirectory() as cwd:
-        sim = demo("sim", cwd)
+        sim = demo("sim", cwd, segment_seconds)
         print("sim:", ", ".join(f"{s['name']} {[round(v, 3) for v in s['achieved']]}" for s in sim["segments"]),
               f"metric {sim['metric']:.3f}")
         worst = [0.0, 0.0, 0.0, 0.0]
         for i in range(runs):
-            can = demo("can", cwd)
+            can = demo("can", cwd, segment_seconds)
             d = [[abs(a - b) for a, b in zip(c["achieved"], s["achieved"], strict=True)]
                  for c, s in zip(can["segments"], sim["segments"], strict=True)]
             row = [max(x[k] for x in d) for k in range(3)] + [abs(can["metric"] - sim["metric"])]

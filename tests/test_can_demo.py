@@ -7,11 +7,13 @@ The sim demo runs in lock-step (deterministic); the CAN demo is paced to the wal
 emulated drives, so its body velocities vary from run to run. What must match exactly is compared
 exactly (designs per segment, the design / state events, no fault); body velocities are compared
 per axis with tolerances set from the measured spread. With the policy shipped on 17 Dec 2026
-(runs48G6), whose legs walk, the body's velocity over a 1-s segment depends on when the commands
-land: six CAN runs on the 2-core machine (`python bench/can_vs_sim.py`, beside a training run and
-an evaluation) differed from the sim run by at most 0.078 m/s in vx, vy (0.058 with the policy
-before, 0.013 with earlier ones), 0.186 rad/s in wz and 0.04 in the metric. The tolerances below leave about 2x margin on those. A
-CAN path that did not move the robot would miss the metric by about 0.43 (the sim run's).
+(runs48G8), whose legs walk, the body's velocity over a segment depends on when the commands land.
+Over 1-s segments six CAN runs on the 2-core machine (`python bench/can_vs_sim.py 3 1`, beside policy
+evaluations) differed from the sim run by up to 0.133 m/s in vy and 0.221 rad/s in wz (0.078 and
+0.186 with the policy before), too close to the goals themselves; over 2-s segments, which the test
+now uses, by at most 0.103 m/s in vx, vy, 0.094 rad/s in wz and 0.047 in the metric
+(`python bench/can_vs_sim.py 3`, twice). The tolerances below leave about 2x margin on those. A CAN
+path that did not move the robot would miss the metric by about 0.33 (the sim run's).
 """
 
 from __future__ import annotations
@@ -28,12 +30,12 @@ import pytest
 from modules_hw import odrive as od
 
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
-TOL_TRANSLATION = 0.15
-"""m/s, per vx / vy component (measured spread 0.078)."""
-TOL_YAW = 0.35
-"""rad/s, wz (measured spread 0.186; the goal's yaw rate is 0.825)."""
+TOL_TRANSLATION = 0.2
+"""m/s, per vx / vy component (measured spread 0.103)."""
+TOL_YAW = 0.2
+"""rad/s, wz (measured spread 0.094; the goal's yaw rate is 0.825)."""
 TOL_METRIC = 0.1
-"""Velocity-matching metric (measured spread 0.04)."""
+"""Velocity-matching metric (measured spread 0.047)."""
 ORDERED_KINDS = ("design", "state", "fault")
 """Events whose order is the design sequence."""
 UNORDERED_KINDS = ("module_joined", "module_left")
@@ -42,7 +44,7 @@ UNORDERED_KINDS = ("module_joined", "module_left")
 
 def demo(backend: str, tmp_path: Path, *extra: str) -> dict[str, Any]:
     out = subprocess.run(
-        [*ROBOTD, "demo", "--backend", backend, "--json", "--hotplug", "--segment-seconds", "1", "--no-rerun-save",
+        [*ROBOTD, "demo", "--backend", backend, "--json", "--hotplug", "--segment-seconds", "2", "--no-rerun-save",
          *extra],
         capture_output=True, text=True, timeout=180, cwd=tmp_path,
     )
