@@ -395,6 +395,11 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
         gait_long48, iterations=8, model=replace(gait_long48.model, refit_steps=1000),
         trajopt=replace(gait_long48.trajopt, runs_per_design=144),
         bc=replace(gait_long48.bc, steps=12000, max_seconds=1200.0))
+    # and a ninth: 1.5x the eighth's MPC runs and a longer cloning
+    long8 = load_config(root / "cpu_beta_runs48_gait_long8.toml")
+    assert load_config(root / "cpu_beta_runs48_gait_long9.toml") == replace(
+        long8, iterations=9, trajopt=replace(long8.trajopt, runs_per_design=216),
+        bc=replace(long8.bc, steps=15000, max_seconds=1500.0))
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
     from policy.mbrl import resolved_config_text
 
