@@ -93,6 +93,12 @@ class Joint:
     """Nominal (standing / neutral) angle [rad], used by costs and resets."""
     continuous: bool = False
     """A continuous joint (a wheel's drive): its angle is not part of the state."""
+    mirror_sign: int = 1
+    """How the joint moves in the module's left/right mirror image (the module reflected across its
+    own y-z plane, as the module on port k and the one on port 7 - k are mirror images): +1 for an
+    axis along the module's tangential x (the same angle), -1 for an axis in the y-z plane (the angle
+    reflected about the middle of its range, lower + upper - angle; velocity and torque negated).
+    ``policy.mirror`` uses it; ``tests/test_mirror.py`` checks it against PyBullet."""
 
     @property
     def effort(self) -> float:
@@ -289,7 +295,7 @@ LEG = ModuleType(
     mass=0.3,
     ports=(Port(1, (0.0, 0.0, 0.0), 0.0),),
     joints=(
-        Joint("base", ACTUATORS["X8-9"], math.pi / 6, 5 * math.pi / 6, nominal=math.pi / 2),
+        Joint("base", ACTUATORS["X8-9"], math.pi / 6, 5 * math.pi / 6, nominal=math.pi / 2, mirror_sign=-1),
         # Nominal shoulder (about 0.186 rad): a leg at nominal stance holds the body
         # at the wheels' ride height, so legs and wheels of mixed designs all touch
         # the ground (at shoulder 0 legs would stand at 0.2855 m, wheels in the air).
@@ -309,8 +315,8 @@ WHEEL = ModuleType(
     mass=0.2,
     ports=(Port(1, (0.0, 0.0, 0.0), 0.0),),
     joints=(
-        Joint("steer", ACTUATORS["X5-9"], -math.pi / 3, math.pi / 3, nominal=0.0),
-        Joint("drive", ACTUATORS["X8-9"], -math.inf, math.inf, nominal=0.0, continuous=True),
+        Joint("steer", ACTUATORS["X5-9"], -math.pi / 3, math.pi / 3, nominal=0.0, mirror_sign=-1),
+        Joint("drive", ACTUATORS["X8-9"], -math.inf, math.inf, nominal=0.0, continuous=True, mirror_sign=-1),
     ),
     geometry=_WHEEL_GEOMETRY,
     friction=MappingProxyType(

@@ -27,7 +27,7 @@ from policy.mbrl_config import BCConfig
 from policy.policy_net import PolicyLayout, noise_std, policy_forward
 from policy.trajdata import TrajData
 
-__all__ = ["BCData", "bc_pairs", "gaussian_nll", "BCResult", "annealed_lr", "bc_step", "train_bc"]
+__all__ = ["BCData", "bc_pairs", "mirror_pairs", "with_mirror_pairs", "gaussian_nll", "BCResult", "annealed_lr", "bc_step", "train_bc"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,29 @@ def bc_pairs(traj: TrajData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS)
     return BCData(traj.design, f(inputs), f(np.clip(u, -1, 1)), f(np.clip(tau, -1, 1)), f(tau != 0), f(std))
 
 
+def mirror_pairs(data: BCData) -> BCData:
+    """The left/right mirror image of every pair (``policy.mirror``), on the mirror design."""
+    from policy.mirror import joint_mirror, policy_input_mirror
+
+    design = data.design.mirror()
+    inputs, joints = policy_input_mirror(data.design), joint_mirror(data.design)
+    order = torch.as_tensor(joints.index)
+    return BCData(design, inputs.torch(data.inputs), joints.torch(data.u), joints.torch(data.tau),
+                  data.tau_mask[:, order], data.noise[torch.as_tensor(inputs.index)])
+
+
+def with_mirror_pairs(data: Sequence[BCData]) -> list[BCData]:
+    """``data`` and its mirror pairs, merged per design label (a symmetric design is its own mirror)."""
+    merged: dict[str, list[BCData]] = {}
+    for d in list(data) + [mirror_pairs(d) for d in data]:
+        merged.setdefault(d.design.label(), []).append(d)
+    out = []
+    for parts in merged.values():
+        cat = lambda name: torch.cat([getattr(p, name) for p in parts])  # noqa: E731
+        out.append(BCData(parts[0].design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), parts[0].noise))
+    return out
+
+
 def _loss(out: tuple[Tensor, Tensor], layout: PolicyLayout, u: Tensor, tau: Tensor, mask: Tensor,
           torque_weight: float, beta: float = 0.0) -> Tensor:
     mean, logvar = out
@@ -86,7 +109,7 @@ class BCResult:
     val_u_mse: float
     """Mean squared error of the velocity set points on held-out pairs."""
     pairs: int
-    """Training pairs over all designs."""
+    """Training pairs over all designs (their mirror images, with ``mirror``, not counted)."""
     steps: int
     """Optimiser steps taken (fewer than configured when the wall-time cap was reached)."""
 
@@ -150,6 +173,9 @@ def train_bc(
     val = [s[1] for s in splits]
     if not train:
         raise ValueError("behaviour cloning needs at least one design with two or more pairs")
+    pairs = sum(len(d) for d in train)
+    if cfg.mirror:
+        train = with_mirror_pairs(train)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     tail: list[float] = []
     start = time.monotonic()
@@ -173,5 +199,4 @@ def train_bc(
         if step % 50 == 0:
             bar.set_postfix(loss=f"{loss:.3f}")
     val_loss, val_mse = evaluate_bc(net, val, cfg.torque_weight)
-    return BCResult(float(np.mean(tail)) if tail else float("nan"), val_loss, val_mse,
-                    sum(len(d) for d in train), steps_done)
+    return BCResult(float(np.mean(tail)) if tail else float("nan"), val_loss, val_mse, pairs, steps_done)

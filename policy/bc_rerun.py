@@ -1,7 +1,7 @@
 """Behaviour cloning again on a finished run's MPC data, with another budget or a warm start.
 
     python -m policy.bc_rerun --run runs/cpu4 --iteration 1 --steps 8000 --max-seconds 660 \\
-        [--init CKPT] --out runs/cpu4/bc_warm/policy
+        [--init CKPT] [--mirror] --out runs/cpu4/bc_warm/policy
 
 Trains the run's policy network (``[bc]`` of the run's config, with
 ``--steps`` and ``--max-seconds`` instead of its own) on the MPC
@@ -49,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="anneal the learning rate to lr x this (default: the run's [bc] setting)")
     ap.add_argument("--nll-beta", type=float, default=None,
                     help="beta-NLL exponent of the cloning loss in [0, 1] (default: the run's [bc] setting)")
+    ap.add_argument("--mirror", action="store_true",
+                    help="also clone every training pair's left/right mirror image (bc.mirror)")
     ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
     ap.add_argument("--quiet", action="store_true")
@@ -61,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         bc = replace(bc, lr_final_factor=args.lr_final_factor)
     if args.nll_beta is not None:
         bc = replace(bc, nll_beta=args.nll_beta)
+    if args.mirror:
+        bc = replace(bc, mirror=True)
     cfg = replace(cfg, bc=bc)
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
@@ -73,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         net.load_state_dict(start.state_dict())  # refuses weights of other sizes
     result = train_bc(net, data, cfg.bc, seed=cfg.seed + its[-1], progress=not args.quiet)
     note = (f"behaviour cloning on {args.run} iteration {','.join(map(str, its))}, {result.steps} steps"
+            + (", with mirror pairs" if cfg.bc.mirror else "")
             + (f", warm-started from {args.init}" if args.init else ""))
     save_checkpoint(args.out, net, loop.policy_manifest(its[-1], note=note, cloned_iterations=list(its)))
     results = _evaluate(args.out, loop.names, cfg, not args.quiet)

@@ -207,6 +207,10 @@ class BCConfig:
     """Cosine-anneal the learning rate to lr x this over the budget (1: constant, the paper's).
     The budget is ``steps`` or ``max_seconds``, whichever runs out first, so a capped stage
     still ends annealed."""
+    mirror: bool = False
+    """Also clone the left/right mirror image of every training pair (``policy.mirror``; a symmetric
+    design's mirror pairs join its own, others' join their mirror design's). The paper: off. Held-out
+    pairs are split off first and are not mirrored."""
     noise_rpy: float = 2e-3
     """Measurement noise std on roll and pitch [rad]."""
     noise_ang_vel: float = 5e-3

@@ -1,0 +1,101 @@
+"""Left/right mirror images (policy.mirror) against PyBullet, and mirrored cloning pairs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from modules_hw.design import Design
+from policy.bc import BCData, bc_pairs, mirror_pairs, with_mirror_pairs
+from policy.goals import velocity_to_displacement
+from policy.mbrl_config import BCConfig
+from policy.mirror import MirrorMap, goal_mirror, joint_mirror, policy_input_mirror, state_mirror
+from policy.policy_net import PolicyLayout
+from policy.trajdata import TrajData
+
+
+def _mirror_error(name: str, joints: MirrorMap | None = None, steps: int = 8) -> float:
+    """Mean |mirror(states of design) - states of mirror design| over a run of smooth random actions."""
+    from sim_backend.env import ModularEnv
+
+    design = Design.from_name(name)
+    actions = np.clip(np.cumsum(np.random.default_rng(0).normal(0.0, 0.3, (steps, design.num_joints)), 0), -1, 1)
+    states, joints = state_mirror(design), joints or joint_mirror(design)
+    errors = []
+    with ModularEnv(design) as env, ModularEnv(design.mirror()) as twin:
+        env.reset(seed=0)
+        twin.reset(seed=0)
+        for u in actions:
+            env.step(u)
+            twin.step(joints(u))
+            errors.append(np.abs(states(env.flat_state()) - twin.flat_state()).mean())
+    return float(np.mean(errors))
+
+
+@pytest.mark.parametrize("name", ["lwwnnl", "wlnlww"])
+def test_the_mirror_run_in_pybullet_is_the_mirror_image(name: str) -> None:
+    """Mirrored actions on the mirror design give the mirrored states; any one joint's sign wrong does not."""
+    design = Design.from_name(name)
+    right = _mirror_error(name)
+    # contact-solver round-off only (measured: 0.003 and 0.001; one wrong sign: 0.018 to 0.2)
+    assert right < 0.01, right
+    joints = joint_mirror(design)
+    for k in range(design.num_joints):
+        sign = joints.sign.copy()
+        sign[k] *= -1
+        wrong = _mirror_error(name, MirrorMap(joints.index, sign, joints.offset))
+        assert wrong > 3 * right, (design.joint_names()[k], wrong, right)
+
+
+def test_policy_inputs_of_the_mirrored_states_are_the_mirrored_inputs() -> None:
+    """The input map agrees with the state map through the yaw frame, for any pose and goal."""
+    design = Design.from_name("lwllnw")
+    layout, twin = PolicyLayout.of(design), PolicyLayout.of(design.mirror())
+    rng = np.random.default_rng(3)
+    states = rng.normal(0.0, 1.0, (50, sum(design.catalog[m.type].state_dim for m in design.modules)))
+    goals = rng.normal(0.0, 0.2, (50, 3))
+    mirrored = policy_input_mirror(design)(layout.inputs(states, goals))
+    np.testing.assert_allclose(mirrored, twin.inputs(state_mirror(design)(states), goal_mirror(goals)), atol=1e-12)
+
+
+def test_mirroring_twice_is_the_identity_and_a_symmetric_design_maps_onto_itself() -> None:
+    design = Design.from_name("lwllnw")
+    x = np.random.default_rng(4).normal(size=(5, PolicyLayout.of(design).in_dim))
+    back = policy_input_mirror(design.mirror())(policy_input_mirror(design)(x))
+    np.testing.assert_allclose(back, x, atol=1e-12)
+    car = Design.from_name("wnwwnw")
+    assert car.mirror().label() == "wnwwnw"
+    joints = joint_mirror(car)  # p1 <-> p6, p3 <-> p4; steer and drive negated
+    np.testing.assert_array_equal(joints.index, [6, 7, 4, 5, 2, 3, 0, 1])
+    np.testing.assert_array_equal(joints.sign, -np.ones(8))
+
+
+def _traj(design: Design, runs: int = 4, steps: int = 6) -> TrajData:
+    rng = np.random.default_rng(5)
+    s = sum(design.catalog[m.type].state_dim for m in design.modules)
+    return TrajData(design, rng.normal(size=(runs, steps + 1, s)), rng.uniform(-1, 1, (runs, steps, design.num_joints)),
+                    rng.normal(size=(runs, steps, design.num_joints)), np.ones((runs, steps), bool),
+                    rng.normal(0.0, 0.2, (runs, 3)))
+
+
+def test_mirror_pairs_are_the_pairs_of_the_mirrored_runs() -> None:
+    """Mirroring cloning pairs equals building pairs from mirrored runs; symmetric designs merge."""
+    design = Design.from_name("lwllnw")
+    traj = _traj(design)
+    cfg = BCConfig()
+    joints = joint_mirror(design)
+    twin = TrajData(design.mirror(), state_mirror(design)(traj.states), joints(traj.actions), joints(traj.torques),
+                    traj.valid, goal_mirror(traj.goals))
+    got, want = mirror_pairs(bc_pairs(traj, cfg)), bc_pairs(twin, cfg)
+    assert got.design.label() == "wnllwl"
+    for field in ("inputs", "u", "tau", "tau_mask", "noise"):
+        torch.testing.assert_close(getattr(got, field), getattr(want, field))
+    # the goal of the mirrored pair is the mirrored goal
+    g = velocity_to_displacement(traj.goals)[0]
+    torch.testing.assert_close(got.inputs[0, 5:8], torch.as_tensor(goal_mirror(g), dtype=torch.float32))
+    car = bc_pairs(_traj(Design.from_name("wnwwnw")), cfg)
+    merged = with_mirror_pairs([car, bc_pairs(traj, cfg)])
+    assert [(d.design.label(), len(d)) for d in merged] == [("wnwwnw", 2 * len(car)), ("lwllnw", len(got)),
+                                                            ("wnllwl", len(got))]
+    assert isinstance(merged[0], BCData)
