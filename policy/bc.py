@@ -82,11 +82,11 @@ def with_mirror_pairs(data: Sequence[BCData]) -> list[BCData]:
     merged: dict[str, list[BCData]] = {}
     for d in list(data) + [mirror_pairs(d) for d in data]:
         merged.setdefault(d.design.label(), []).append(d)
-    out = []
-    for parts in merged.values():
-        cat = lambda name: torch.cat([getattr(p, name) for p in parts])  # noqa: E731
-        out.append(BCData(parts[0].design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), parts[0].noise))
-    return out
+    def cat(parts: list[BCData], field: str) -> Tensor:
+        return torch.cat([getattr(p, field) for p in parts])
+
+    return [BCData(ps[0].design, cat(ps, "inputs"), cat(ps, "u"), cat(ps, "tau"), cat(ps, "tau_mask"), ps[0].noise)
+            for ps in merged.values()]
 
 
 def _loss(out: tuple[Tensor, Tensor], layout: PolicyLayout, u: Tensor, tau: Tensor, mask: Tensor,

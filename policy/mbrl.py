@@ -68,14 +68,16 @@ __all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "RESU
 class CheckpointPolicy:
     """A picklable controller factory: the policy checkpoint at ``path`` through PolicyRunner."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, mirror_average: bool | None = None) -> None:
         self.path = str(path)
+        self.mirror_average = mirror_average
+        """None: the checkpoint's own inference setting."""
 
     def __call__(self, design: Design) -> Any:
         from policy.evaluate import runner_controller
         from policy.runtime import PolicyRunner
 
-        return runner_controller(PolicyRunner.from_checkpoint(self.path, design))
+        return runner_controller(PolicyRunner.from_checkpoint(self.path, design, self.mirror_average))
 
 
 class Loop:

@@ -27,7 +27,7 @@ from torch import nn
 
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
-from policy.checkpoint import check_design, load_checkpoint
+from policy.checkpoint import CheckpointError, check_design, load_checkpoint
 from policy.gnn import GNNConfig, ModularGNN
 from policy.goals import GoalLimits
 from policy.graph import GraphBatch
@@ -306,11 +306,21 @@ class PolicyRunner:
     then binds a design (sharing the weights).
     """
 
-    def __init__(self, net: nn.Module, manifest: Mapping[str, Any], design: Design | None = None) -> None:
+    def __init__(self, net: nn.Module, manifest: Mapping[str, Any], design: Design | None = None,
+                 mirror_average: bool | None = None) -> None:
         if manifest.get("kind") != "policy":
             raise ValueError(f"PolicyRunner needs a policy checkpoint, not a {manifest.get('kind')!r} one")
         self.net = net.eval()
         self.manifest = dict(manifest)
+        if mirror_average is not None:
+            self.manifest["inference"] = {**self.manifest.get("inference", {}), "mirror_average": bool(mirror_average)}
+        inference = self.manifest.get("inference", {})
+        if not isinstance(inference, Mapping) or not isinstance(inference.get("mirror_average", False), bool):
+            raise CheckpointError(f"manifest 'inference' must be an object with a true/false 'mirror_average', "
+                                  f"got {inference!r}")
+        self.mirror_average = bool(inference.get("mirror_average", False))
+        """Average each output with the mirrored output for the mirrored inputs (:meth:`act`); the
+        manifest's ``inference.mirror_average`` unless given."""
         self.dt = float(manifest.get("dt", 1.0 / 12.0))
         self.goal_limits: dict[str, float] = dict(manifest.get("goal_limits", {}))
         self.design = design
@@ -321,16 +331,16 @@ class PolicyRunner:
 
     @classmethod
     def from_checkpoint(cls, source: str | Path | tuple[nn.Module, Mapping[str, Any]],
-                        design: Design | None = None) -> PolicyRunner:
+                        design: Design | None = None, mirror_average: bool | None = None) -> PolicyRunner:
         """From a checkpoint directory or an already loaded ``(module, manifest)``."""
         if isinstance(source, tuple):
             net, manifest = source
         else:
             net, manifest = load_checkpoint(source, kind="policy")
-        return cls(net, manifest, design)
+        return cls(net, manifest, design, mirror_average)
 
     def for_design(self, design: Design) -> PolicyRunner:
-        """A runner for another design with the same weights."""
+        """A runner for another design with the same weights (and the same inference settings)."""
         return PolicyRunner(self.net, self.manifest, design)
 
     @property
@@ -358,6 +368,19 @@ class PolicyRunner:
                 d = self._out_dims[t]
                 spans.append(slice(0, 0) if at is None else slice(at.start + r * d, at.start + (r + 1) * d))
             self._spans = spans
+        self._twin: PolicyRunner | None = None
+        if self.mirror_average:
+            from policy.mirror import policy_input_mirror
+
+            twin = design.mirror()
+            self._twin = PolicyRunner(self.net, self.manifest, twin, mirror_average=False)
+            self._in_mirror = policy_input_mirror(design)
+            self._in_splits = np.cumsum([self._in_dims[m.type] for m in twin.modules])[:-1]
+            # per module of ``design``: its place in the mirror design's order, and its output signs
+            where = {m.uid: i for i, m in enumerate(twin.modules)}
+            joints = {t.name: np.array([j.mirror_sign for j in t.joints], dtype=np.float32)
+                      for t in design.catalog.types}
+            self._out_back = [(where[m.uid], np.tile(joints[m.type], 2)) for m in design.modules]
 
     def act(self, inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Per-module inputs (design order, :func:`policy.layouts.policy_inputs`) -> mean outputs.
@@ -365,11 +388,31 @@ class PolicyRunner:
         Each output is the module's normalised [u_1..u_J, tau_1..tau_J]
         (empty for a module without joints). Raises PolicyOutputError on a
         non-finite output and PolicyInputError on inputs of the wrong shape.
+
+        With :attr:`mirror_average` the output is the mean of the network's
+        output and the mirror image (``policy.mirror``) of its output on the
+        mirror design for the mirrored inputs, each clipped to [-1, 1] first: the policy then does exactly the
+        mirror of what it does for the mirrored situation, and a symmetric
+        design drives straight when told to. It costs a second forward pass.
         """
         if self.design is None:
             raise PolicyInputError("this PolicyRunner holds weights only: bind a design with for_design(design)")
         if len(inputs) != len(self._rows):
             raise PolicyInputError(f"{self.design.label()} has {len(self._rows)} modules, got {len(inputs)} inputs")
+        out = self._act_once(inputs)
+        if self._twin is None:
+            return out
+        try:
+            flat = np.concatenate([np.asarray(x, dtype=np.float64).reshape(-1) for x in inputs])
+            mirrored = self._twin._act_once(np.split(self._in_mirror(flat), self._in_splits))
+        except (ValueError, IndexError) as exc:
+            raise PolicyInputError(f"policy input of the wrong size for {self.design.label()}: {exc}") from exc
+        # both clipped to the actions' range first, as every consumer clips (an average of two actions)
+        return [0.5 * (np.clip(y, -1.0, 1.0) + np.clip(mirrored[j], -1.0, 1.0) * sign)
+                for y, (j, sign) in zip(out, self._out_back, strict=True)]
+
+    def _act_once(self, inputs: Sequence[np.ndarray]) -> list[np.ndarray]:
+        assert self.design is not None
         if self._plan is not None:
             return self._act_plan(inputs)
         try:

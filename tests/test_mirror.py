@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -99,3 +101,77 @@ def test_mirror_pairs_are_the_pairs_of_the_mirrored_runs() -> None:
     assert [(d.design.label(), len(d)) for d in merged] == [("wnwwnw", 2 * len(car)), ("lwllnw", len(got)),
                                                             ("wnllwl", len(got))]
     assert isinstance(merged[0], BCData)
+
+
+def test_a_mirror_averaged_runner_is_mirror_equivariant(tmp_path: Path) -> None:
+    """act(mirrored inputs) on the mirror design is the mirror of act(inputs); a car told to go
+    straight steers symmetrically; off, the network's output is returned unchanged."""
+    from policy.checkpoint import fresh_policy_checkpoint, load_checkpoint
+    from policy.gnn import GNNConfig
+    from policy.layouts import policy_in_dims, policy_inputs
+    from policy.runtime import PolicyRunner
+
+    path = fresh_policy_checkpoint(tmp_path / "p", config=GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32))
+    net, manifest = load_checkpoint(path, kind="policy")
+    rng = np.random.default_rng(6)
+    for name in ("lwllnw", "wnwwnw"):
+        design = Design.from_name(name)
+        plain = PolicyRunner(net, manifest, design)
+        runner = PolicyRunner(net, manifest, design, mirror_average=True)
+        twin = runner.for_design(design.mirror())
+        assert runner.mirror_average and twin.mirror_average and not plain.mirror_average
+        states = [rng.normal(0.0, 0.5, design.catalog[m.type].state_dim) for m in design.modules]
+        goal = np.array([0.1, -0.05, 0.2])
+        inputs = policy_inputs(design, states, goal)
+        flat = np.concatenate(inputs)
+        out = np.concatenate(runner.act(inputs))
+        widths = [policy_in_dims(design.catalog)[m.type] for m in design.mirror().modules]
+        mirrored_in = np.split(policy_input_mirror(design)(flat), np.cumsum(widths)[:-1])
+        mirrored_out = np.concatenate(twin.act(mirrored_in))
+        joints = joint_mirror(design)
+        u, tau = _split_outputs(design, out)
+        u_m, tau_m = _split_outputs(design.mirror(), mirrored_out)
+        np.testing.assert_allclose(joints(u), u_m, atol=1e-6)
+        np.testing.assert_allclose(joints(tau), tau_m, atol=1e-6)
+        raw = np.concatenate(plain.act(inputs))
+        assert np.abs(raw - out).max() > 1e-3  # an untrained network is far from symmetric
+    car = Design.from_name("wnwwnw")
+    straight = policy_inputs(car, [np.zeros(car.catalog[m.type].state_dim) for m in car.modules],
+                             np.array([0.2, 0.0, 0.0]))
+    u, _ = _split_outputs(car, np.concatenate(PolicyRunner(net, manifest, car, mirror_average=True).act(straight)))
+    np.testing.assert_allclose(joint_mirror(car)(u), u, atol=1e-6)  # p1 steers as p6 does, mirrored
+
+
+def _split_outputs(design: Design, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat per-module [u..., tau...] outputs -> (u, tau) in joint order."""
+    u, tau, at = [], [], 0
+    for m in design.modules:
+        j = design.catalog[m.type].num_joints
+        u.append(flat[at : at + j])
+        tau.append(flat[at + j : at + 2 * j])
+        at += 2 * j
+    return np.concatenate(u), np.concatenate(tau)
+
+
+def test_export_sets_the_inference_setting_and_stores_its_evaluation(tmp_path: Path) -> None:
+    """policy.export writes a checkpoint that runs mirror-averaged, with the evaluation of exactly that."""
+    from policy.checkpoint import CheckpointError, fresh_policy_checkpoint, load_checkpoint, read_manifest
+    from policy.evaluate import EvalSettings, evaluate_designs
+    from policy.export import main
+    from policy.gnn import GNNConfig
+    from policy.mbrl import CheckpointPolicy
+    from policy.runtime import PolicyRunner
+
+    src = fresh_policy_checkpoint(tmp_path / "p", config=GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32))
+    assert main(["--policy", str(src), "--out", str(tmp_path / "out"), "--mirror-average", "--designs", "wnwwnw",
+                 "--workers", "1", "--quiet"]) == 0
+    manifest = read_manifest(tmp_path / "out", kind="policy")
+    assert manifest["inference"] == {"mirror_average": True}
+    assert PolicyRunner.from_checkpoint(tmp_path / "out").mirror_average
+    again = evaluate_designs(["wnwwnw"], CheckpointPolicy(tmp_path / "out"), EvalSettings(), 1, False)[0]
+    assert manifest["evaluation"]["designs"]["wnwwnw"]["mean"] == pytest.approx(again.mean, abs=1e-9)
+    plain = evaluate_designs(["wnwwnw"], CheckpointPolicy(src), EvalSettings(), 1, False)[0]
+    assert plain.mean != pytest.approx(again.mean, abs=1e-6)
+    net, bad = load_checkpoint(tmp_path / "out", kind="policy")
+    with pytest.raises(CheckpointError, match="mirror_average"):
+        PolicyRunner(net, {**bad, "inference": {"mirror_average": "yes"}})

@@ -5,13 +5,15 @@
     robotd eval --policy robotd/assets/policy --designs train
     robotd eval --policy runs/cpu/policy --designs all --workers 2 --out runs/cpu/eval --json
     robotd eval --policy runs/cpu/policy --designs train --also hc-mlp=runs/cpu/hc_mlp/policy
+    robotd eval --policy robotd/assets/policy --designs train --no-mirror-average
 
 Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
 the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each
 (``--start-noise``: from perturbed rest poses, drawn from ``--seed``);
 writes ``eval.csv``, ``eval.md`` and a box plot ``eval.png`` of the training
 vs transfer designs to ``--out``, prints the markdown table (or, with
-``--json``, the per-design values and set means).
+``--json``, the per-design values and set means). ``--mirror-average`` /
+``--no-mirror-average`` override the checkpoint's inference setting.
 """
 
 from __future__ import annotations
@@ -37,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "vmax) instead of the same settled one; --seed picks the draw")
     p.add_argument("--seed", type=int, default=None,
                    help="with --start-noise: seed of the first test goal's start draw (default 0)")
+    p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
+                   help="average each action with the mirror image of the action for the mirrored situation "
+                        "(policy.runtime.PolicyRunner.act); default: the checkpoint's inference.mirror_average")
     p.add_argument("--json", action="store_true", help="print per-design values and set means as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -81,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
         read_manifest(path, kind="policy")  # a clear error before any simulation starts
     settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0)
     workers = default_workers(args.workers)
-    results = {label: evaluate_designs(names, CheckpointPolicy(path), settings, workers, not args.quiet)
+    results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average), settings, workers,
+                                       not args.quiet)
                for label, path in policies.items()}
     main = results["policy"]
     paths = eval_report.write_all(main, args.out)

@@ -1,0 +1,65 @@
+"""Export a policy checkpoint with inference settings, evaluated as it will run.
+
+    python -m policy.export --policy runs/runs48G9/policy --out robotd/assets/policy --mirror-average \\
+        --designs all --workers 1 --report runs/runs48G9/final_mirror
+
+Copies the weights, sets the manifest's ``inference`` settings (read by
+``policy.runtime.PolicyRunner``: ``mirror_average`` averages each action with
+the mirror image of the action for the mirrored situation), evaluates the
+result on ``--designs`` with the velocity-matching metric and stores that
+evaluation in the manifest, with the ``robotd eval`` command that
+reproduces it. ``--report`` also writes eval.csv / eval.md / eval.png there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from modules_hw.design import design_set
+from policy import eval_report
+from policy.checkpoint import load_checkpoint, save_checkpoint
+from policy.evaluate import EvalSettings, default_workers, evaluate_designs
+from policy.mbrl import CheckpointPolicy
+from policy.torch_setup import configure_torch
+
+
+def export(src: Path, out: Path, mirror_average: bool, designs: str = "all", workers: int = 0,
+           report: Path | None = None, progress: bool = True) -> dict[str, float]:
+    """Write ``src`` to ``out`` with the inference settings and its evaluation; the set means."""
+    net, manifest = load_checkpoint(src, kind="policy")
+    manifest["inference"] = {**manifest.get("inference", {}), "mirror_average": mirror_average}
+    results = evaluate_designs(design_set(designs), CheckpointPolicy(src, mirror_average), EvalSettings(),
+                               default_workers(workers), progress)
+    manifest["evaluation"] = {
+        **eval_report.to_json(results), "designs_spec": designs, "windows": EvalSettings().windows,
+        "command": f"robotd eval --policy {out} --designs {designs}",
+    }
+    manifest["exported_from"] = str(src)
+    save_checkpoint(out, net, manifest)
+    if report is not None:
+        eval_report.write_all(results, report)
+    return eval_report.set_means(results)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policy", type=Path, required=True, help="policy checkpoint to export")
+    ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write (replaced)")
+    ap.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=False,
+                    help="set inference.mirror_average (default: off)")
+    ap.add_argument("--designs", default="all", help="designs to evaluate (default all)")
+    ap.add_argument("--workers", type=int, default=0, help="evaluation processes (default: all cores)")
+    ap.add_argument("--report", type=Path, default=None, help="also write eval.csv/.md/.png here")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    configure_torch(1)
+    means = export(args.policy, args.out, args.mirror_average, args.designs, args.workers, args.report,
+                   not args.quiet)
+    print(json.dumps({"out": str(args.out), "mirror_average": args.mirror_average, **means}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
