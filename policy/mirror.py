@@ -29,7 +29,7 @@ from modules_hw.catalog import ModuleType
 from modules_hw.design import Design
 from policy.layouts import ROOT_POLICY_FEATURES
 
-__all__ = ["MirrorMap", "mirror_design", "state_mirror", "joint_mirror", "policy_input_mirror", "goal_mirror",
+__all__ = ["MirrorMap", "state_mirror", "joint_mirror", "policy_input_mirror", "goal_mirror",
            "BASE_MIRROR_SIGNS", "ROOT_INPUT_MIRROR_SIGNS"]
 
 BASE_MIRROR_SIGNS: dict[str, float] = {
@@ -60,11 +60,6 @@ class MirrorMap:
         sign = torch.as_tensor(self.sign, dtype=x.dtype)
         offset = torch.as_tensor(self.offset, dtype=x.dtype)
         return x[..., torch.as_tensor(self.index)] * sign + offset
-
-
-def mirror_design(design: Design) -> Design:
-    """The mirror image, with the modules of the mirrored ports in canonical order."""
-    return design.mirror()
 
 
 def _order(design: Design) -> list[int]:
