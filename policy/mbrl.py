@@ -359,7 +359,8 @@ def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None
 
 
 EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_seconds", "model.refit_lr_factor",
-                     "model.new_data_fraction", "collect.periodic_per_joint", "collect.gait_per_joint",
+                     "model.new_data_fraction", "model.mirror", "collect.periodic_per_joint",
+                     "collect.gait_per_joint",
                      "trajopt.runs_per_design", "bc.steps", "bc.max_seconds", "bc.mirror")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the

@@ -110,6 +110,10 @@ class ModelConfig:
     """Sequences per design per step."""
     new_data_fraction: float = 0.1
     """Fraction of each refit batch drawn from the newest iteration's data."""
+    mirror: bool = False
+    """Also train on the left/right mirror image of every training episode (``policy.mirror``; a
+    symmetric design's mirror episodes join its own, others' join their mirror design's when it is
+    trained). The paper: off. Validation stays on the held-out random rollouts, unmirrored."""
     max_seq_len: int = 9
     """Longest predicted sequence of the curriculum."""
     seq_len_every: int = 1000

@@ -9,7 +9,8 @@ per step). A refit continues the previous model at a lower learning rate
 with the full sequence length and all designs per step, and draws
 ``new_data_fraction`` of every design's windows from the newest TrajOpt
 data. Validation always uses the same held-out random rollouts, so
-the error is comparable across iterations.
+the error is comparable across iterations. With ``model.mirror`` every
+training episode's mirror image (``policy.mirror``) is trained on too.
 
 A long fit checkpoints itself every ``CHECKPOINT_SECONDS`` (model weights,
 optimiser, step, RNG and the training seconds spent, ``trainer.pt`` beside
@@ -36,7 +37,8 @@ from policy.model import DynamicsModel
 from policy.train_model import Batch, ModelTrainer, TrainConfig, build_core, make_batch
 from policy.trajdata import TrajData
 
-__all__ = ["fit_model", "as_rollouts", "merge_rollouts", "MixedTrainer", "CHECKPOINT_SECONDS"]
+__all__ = ["fit_model", "as_rollouts", "merge_rollouts", "mirror_rollouts", "with_mirror_episodes", "MixedTrainer",
+           "CHECKPOINT_SECONDS"]
 
 CHECKPOINT_SECONDS = 300.0
 """Wall time between mid-stage checkpoints of a model fit."""
@@ -69,6 +71,26 @@ def merge_rollouts(parts: Sequence[Rollouts]) -> Rollouts:
     cat = lambda f: np.concatenate([getattr(p, f) for p in padded])  # noqa: E731
     torques = np.concatenate([p.torques if p.torques is not None else np.zeros_like(p.actions) for p in padded])
     return Rollouts(parts[0].design, cat("states"), cat("actions"), cat("valid"), parts[0].dt, torques)
+
+
+def mirror_rollouts(data: Rollouts) -> Rollouts:
+    """The left/right mirror image of every episode (``policy.mirror``), on the mirror design."""
+    from policy.mirror import joint_mirror, state_mirror
+
+    states, joints = state_mirror(data.design), joint_mirror(data.design)
+    f32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731
+    torques = None if data.torques is None else f32(joints(data.torques))
+    return Rollouts(data.design.mirror(), f32(states(data.states)), f32(joints(data.actions)), data.valid,
+                    data.dt, torques, data.meta)
+
+
+def with_mirror_episodes(data: Mapping[str, Rollouts]) -> dict[str, Rollouts]:
+    """Each design's episodes and the mirror images of those of its mirror design (itself when symmetric)."""
+    out = {}
+    for name, rollouts in data.items():
+        twins = [mirror_rollouts(r) for r in data.values() if r.design.mirror().label() == name]
+        out[name] = merge_rollouts([rollouts, *twins])  # on rollouts.design: the same layout, same label
+    return out
 
 
 class MixedTrainer(ModelTrainer):
@@ -147,6 +169,8 @@ def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, 
         traj = [as_rollouts(e[n]) for e in earlier]
         train[n] = merge_rollouts([tr, *extra, *traj]) if extra or traj else tr
         val[n] = va
+    if cfg.model.mirror:
+        train = with_mirror_episodes(train)
     refit = previous is not None
     tcfg = _train_config(cfg, refit, len(names), seed)
     resume = (out / PARTIAL).is_file()
@@ -161,6 +185,8 @@ def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, 
     trainer: ModelTrainer
     if refit:
         newest = {n: as_rollouts(earlier[-1][n]) for n in names}
+        if cfg.model.mirror:
+            newest = with_mirror_episodes(newest)
         trainer = MixedTrainer(model, train, val, tcfg, newest, cfg.model.new_data_fraction)
     else:
         trainer = ModelTrainer(model, train, val, tcfg)

@@ -481,3 +481,38 @@ def test_model_fit_trains_on_the_periodic_rollouts_too_and_validates_on_the_spli
     without = mbrl_model.fit_model(off, tmp_path / "random", [], None, tmp_path / "b", seed=0, progress=False)
     assert without["model_train_episodes"] == len(cfg.designs) * 9
     assert with_periodic["model_val_baseline"] == without["model_val_baseline"]  # the same held-out splines
+
+
+def test_model_mirror_trains_on_every_episode_and_its_mirror_image(tmp_path: Path) -> None:
+    """model.mirror doubles a symmetric design's training episodes with their exact mirror images;
+    an asymmetric design gets its mirror design's episodes, mirrored; validation is unchanged."""
+    import torch
+
+    from policy import mbrl_model
+    from policy.data import save_rollouts, synthetic_rollouts
+    from policy.mirror import joint_mirror
+
+    torch.set_num_threads(1)
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY.replace("first_steps = 40", "first_steps = 2"))
+    cfg = load_config(config)
+    (tmp_path / "random").mkdir()
+    for i, name in enumerate(cfg.designs):
+        save_rollouts(tmp_path / "random" / f"{name}.npz", synthetic_rollouts(Design.from_name(name), 10, 12, seed=i))
+    plain = mbrl_model.fit_model(cfg, tmp_path / "random", [], None, tmp_path / "a", seed=0, progress=False)
+    mirrored = replace(cfg, model=replace(cfg.model, mirror=True))
+    both = mbrl_model.fit_model(mirrored, tmp_path / "random", [], None, tmp_path / "b", seed=0, progress=False)
+    assert all(Design.from_name(n).is_symmetric() for n in cfg.designs)
+    assert both["model_train_episodes"] == 2 * plain["model_train_episodes"] == len(cfg.designs) * 18
+    assert both["model_val_baseline"] == plain["model_val_baseline"]
+
+    car = synthetic_rollouts(Design.from_name("wnwwnw"), 3, 5, seed=1)
+    twin = mbrl_model.mirror_rollouts(car)
+    back = mbrl_model.mirror_rollouts(twin)
+    np.testing.assert_allclose(back.states, car.states, atol=1e-6)
+    np.testing.assert_allclose(twin.actions, joint_mirror(car.design)(car.actions), atol=1e-6)
+    left = synthetic_rollouts(Design.from_name("lwllnw"), 2, 5, seed=2)
+    right = synthetic_rollouts(Design.from_name("wnllwl"), 3, 5, seed=3)
+    merged = mbrl_model.with_mirror_episodes({"lwllnw": left, "wnllwl": right})
+    assert merged["lwllnw"].num_episodes == 5 and merged["wnllwl"].num_episodes == 5
+    np.testing.assert_allclose(merged["lwllnw"].states[2:], mbrl_model.mirror_rollouts(right).states, atol=1e-6)

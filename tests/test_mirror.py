@@ -175,3 +175,4 @@ def test_export_sets_the_inference_setting_and_stores_its_evaluation(tmp_path: P
     net, bad = load_checkpoint(tmp_path / "out", kind="policy")
     with pytest.raises(CheckpointError, match="mirror_average"):
         PolicyRunner(net, {**bad, "inference": {"mirror_average": "yes"}})
+
