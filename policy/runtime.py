@@ -391,9 +391,10 @@ class PolicyRunner:
 
         With :attr:`mirror_average` the output is the mean of the network's
         output and the mirror image (``policy.mirror``) of its output on the
-        mirror design for the mirrored inputs, each clipped to [-1, 1] first: the policy then does exactly the
-        mirror of what it does for the mirrored situation, and a symmetric
-        design drives straight when told to. It costs a second forward pass.
+        mirror design for the mirrored inputs, each clipped to [-1, 1] first:
+        the policy then does exactly the mirror of what it does in the
+        mirrored situation (a symmetric design at rest told to go straight
+        gets a symmetric command). It costs a second forward pass.
         """
         if self.design is None:
             raise PolicyInputError("this PolicyRunner holds weights only: bind a design with for_design(design)")
