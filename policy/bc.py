@@ -27,7 +27,8 @@ from policy.mbrl_config import BCConfig
 from policy.policy_net import PolicyLayout, noise_std, policy_forward
 from policy.trajdata import TrajData
 
-__all__ = ["BCData", "bc_pairs", "mirror_pairs", "with_mirror_pairs", "gaussian_nll", "BCResult", "annealed_lr", "bc_step", "train_bc"]
+__all__ = ["BCData", "bc_pairs", "mirror_pairs", "with_mirror_pairs", "gaussian_nll", "BCResult", "annealed_lr",
+           "bc_step", "train_bc"]
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,7 @@ def with_mirror_pairs(data: Sequence[BCData]) -> list[BCData]:
     merged: dict[str, list[BCData]] = {}
     for d in list(data) + [mirror_pairs(d) for d in data]:
         merged.setdefault(d.design.label(), []).append(d)
+
     def cat(parts: list[BCData], field: str) -> Tensor:
         return torch.cat([getattr(p, field) for p in parts])
 
