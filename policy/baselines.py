@@ -12,12 +12,14 @@ Both are cloned from the same pairs as the GNN policy of that iteration
 checkpoints under ``RUN/baselines/<arch>``::
 
     python -m policy.baselines --config configs/cpu.toml --run runs/cpu --iteration 2
+    python -m policy.baselines --config configs/cpu_beta_runs48_gait_long8.toml --run runs/runs48G9 --iteration 8,9
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +29,7 @@ from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import design_set
 from policy import eval_report, layouts
 from policy.bc import bc_pairs, train_bc
+from policy.bc_rerun import parse_iterations
 from policy.checkpoint import make_manifest, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs
 from policy.goals import DEFAULT_LIMITS
@@ -34,7 +37,7 @@ from policy.mbrl_config import MBRLConfig, config_to_dict, load_config
 from policy.rundir import atomic_write_text
 from policy.torch_setup import configure_torch
 from policy.train_model import build_core
-from policy.trajdata import load_trajdata
+from policy.trajdata import TrajData, load_trajdata
 
 __all__ = ["BASELINES", "train_baseline", "evaluate_baseline", "main"]
 
@@ -42,10 +45,15 @@ BASELINES: dict[str, str] = {"hc-mlp": "all", "trunk-mlp": "train"}
 """Architecture -> the design set it can be evaluated on."""
 
 
-def train_baseline(cfg: MBRLConfig, run_dir: Path, arch: str, iteration: int, progress: bool = True) -> Path:
-    """Clone an MLP policy from iteration ``iteration``'s TrajOpt data; return its checkpoint."""
+def train_baseline(cfg: MBRLConfig, run_dir: Path, arch: str, iteration: int | Sequence[int],
+                   progress: bool = True) -> Path:
+    """Clone an MLP policy from the TrajOpt data of ``iteration`` (or of several, merged as
+    ``policy.bc_rerun --iteration 8,9`` merges them); return its checkpoint."""
+    its = (iteration,) if isinstance(iteration, int) else tuple(iteration)
     names = list(cfg.designs)
-    data = [bc_pairs(load_trajdata(run_dir / f"iter{iteration}" / "trajopt" / f"{n}.npz"), cfg.bc) for n in names]
+    data = [bc_pairs(TrajData.concat([load_trajdata(run_dir / f"iter{i}" / "trajopt" / f"{n}.npz") for i in its]),
+                     cfg.bc) for n in names]
+    iteration = its[-1]
     torch.manual_seed(cfg.seed + 100 + iteration)
     net = build_core(arch, DEFAULT_CATALOG, names, cfg.bc.gnn(),
                      layouts.policy_in_dims(DEFAULT_CATALOG), layouts.policy_out_dims(DEFAULT_CATALOG))
@@ -53,7 +61,7 @@ def train_baseline(cfg: MBRLConfig, run_dir: Path, arch: str, iteration: int, pr
     manifest = make_manifest(
         "policy", arch, DEFAULT_CATALOG, cfg.bc.gnn(), dt=DEFAULT_LIMITS.dt,
         goal_limits={"max_speed": DEFAULT_LIMITS.max_speed, "max_yaw_rate": DEFAULT_LIMITS.max_yaw_rate},
-        designs=names, trained=True, iteration=iteration, train_config=config_to_dict(cfg),
+        designs=names, trained=True, iteration=iteration, cloned_iterations=list(its), train_config=config_to_dict(cfg),
         bc={"train_loss": result.train_loss, "val_loss": result.val_loss, "val_u_mse": result.val_u_mse,
             "pairs": result.pairs, "steps": result.steps},
     )
@@ -79,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="train and evaluate the MLP policy baselines of a run")
     p.add_argument("--config", type=Path, required=True)
     p.add_argument("--run", type=Path, required=True)
-    p.add_argument("--iteration", type=int, required=True, help="whose TrajOpt data to clone")
+    p.add_argument("--iteration", type=parse_iterations, required=True,
+                   help="whose TrajOpt data to clone (a comma list merges iterations, e.g. 8,9)")
     p.add_argument("--arch", choices=sorted(BASELINES), action="append", help="default: both")
     p.add_argument("--designs", default=None, help="override the evaluated designs (e.g. a transfer subset)")
     args = p.parse_args(argv)

@@ -41,7 +41,7 @@ from policy.trajdata import TrajData, load_trajdata
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True, help="a run directory of robotd train")
-    ap.add_argument("--iteration", type=_iterations, default=(1,),
+    ap.add_argument("--iteration", type=parse_iterations, default=(1,),
                     help="whose MPC trajectories to clone (a comma list merges iterations)")
     ap.add_argument("--steps", type=int, required=True)
     ap.add_argument("--max-seconds", type=float, default=0.0, help="wall-time cap (0: none)")
@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _iterations(text: str) -> tuple[int, ...]:
+def parse_iterations(text: str) -> tuple[int, ...]:
+    """``"3"`` or ``"1,2,3"`` -> the iterations (argparse type; raises ArgumentTypeError)."""
     try:
         its = tuple(int(t) for t in text.split(","))
     except ValueError:
