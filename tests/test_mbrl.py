@@ -400,6 +400,11 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     assert load_config(root / "cpu_beta_runs48_gait_long9.toml") == replace(
         long8, iterations=9, trajopt=replace(long8.trajopt, runs_per_design=216),
         bc=replace(long8.bc, steps=15000, max_seconds=1500.0))
+    # and a tenth whose model also trains on every episode's mirror image, with the eighth's MPC runs
+    long9 = load_config(root / "cpu_beta_runs48_gait_long9.toml")
+    assert load_config(root / "cpu_beta_runs48_gait_long10.toml") == replace(
+        long9, iterations=10, model=replace(long9.model, mirror=True),
+        trajopt=replace(long9.trajopt, runs_per_design=144))
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
     from policy.mbrl import resolved_config_text
 
