@@ -13,7 +13,14 @@ evaluations) differed from the sim run by up to 0.133 m/s in vy and 0.221 rad/s 
 0.186 with the policy before), too close to the goals themselves; over 2-s segments, which the test
 now uses, by at most 0.103 m/s in vx, vy, 0.094 rad/s in wz and 0.047 in the metric
 (`python bench/can_vs_sim.py 3`, twice). The tolerances below leave about 2x margin on those. A CAN
-path that did not move the robot would miss the metric by about 0.33 (the sim run's).
+path that did not move the robot would miss the metric by about 0.42 (the sim run's).
+
+With the policy shipped on 18 Dec 2026 (runs48G9, iterations 8 + 9) `python bench/can_vs_sim.py 3 2`
+gave at most 0.032 m/s, 0.092 rad/s and 0.011 in the metric on the idle machine, and 0.054 m/s,
+0.109 rad/s and 0.025 beside a model refit. Only with the two cores oversubscribed (a CI run beside
+two training workers and two evaluation workers) did the CAN run lag its wall-clock pace enough to
+miss the metric (0.260 against 0.419): the failure messages carry the CAN run's timing to tell that
+case from a broken CAN path.
 """
 
 from __future__ import annotations
@@ -77,14 +84,15 @@ def test_can_demo_matches_the_sim_demo(tmp_path: Path) -> None:
     assert can["designs"] == sim["designs"] == ["llllll", "lnllll"]
     assert not any(e["kind"] == "fault" for e in can["events"])
     assert events(can) == events(sim), "the same joins, leaves, designs and state changes"
+    timing = f"CAN run's timing {can['timing']} (deadline misses mean an overloaded machine)"
     for c, s in zip(can["segments"], sim["segments"], strict=True):
         assert c["goal"] == s["goal"]
         assert c["active_ticks"] >= s["active_ticks"] - 2, "the CAN path stayed ACTIVE (no fault)"
         # same policy, same physics, through CAN frames and emulated drives: close body velocities
         (cvx, cvy, cwz), (svx, svy, swz) = c["achieved"], s["achieved"]
-        assert (cvx, cvy) == pytest.approx((svx, svy), abs=TOL_TRANSLATION), c["name"]
-        assert cwz == pytest.approx(swz, abs=TOL_YAW), c["name"]
-    assert can["metric"] == pytest.approx(sim["metric"], abs=TOL_METRIC)
+        assert (cvx, cvy) == pytest.approx((svx, svy), abs=TOL_TRANSLATION), f"{c['name']}; {timing}"
+        assert cwz == pytest.approx(swz, abs=TOL_YAW), f"{c['name']}; {timing}"
+    assert can["metric"] == pytest.approx(sim["metric"], abs=TOL_METRIC), timing
     commands = logged_commands(tmp_path / "bus.log")
     assert commands[od.Cmd.SET_INPUT_VEL] >= 6 * 3 * 50, "a Set_Input_Vel per joint per ACTIVE tick"
     assert commands[od.Cmd.GET_ENCODER_ESTIMATES] > commands[od.Cmd.SET_INPUT_VEL], "and the feedback received"
