@@ -361,11 +361,12 @@ def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None
 EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_seconds", "model.refit_lr_factor",
                      "model.new_data_fraction", "model.mirror", "collect.periodic_per_joint",
                      "collect.gait_per_joint",
-                     "trajopt.runs_per_design", "bc.steps", "bc.max_seconds", "bc.mirror")
+                     "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after", "bc.steps",
+                     "bc.max_seconds", "bc.mirror")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
-next model stage; the number of MPC runs per design; the cloning budget and whether it clones mirror pairs).
-The sizes of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
+next model stage; the number of MPC runs per design and their DDP iterations; the cloning budget and whether it
+clones mirror pairs). The sizes of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")
 """Settings any resume may change: how the work is spread over the cores. Rollouts, MPC runs and evaluations

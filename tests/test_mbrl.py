@@ -197,13 +197,15 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
     assert check_resume(stored, periodic, tmp_path) == (2, ["collect.periodic_per_joint"])
     gait = {**stored, "iterations": 3, "collect": {**stored["collect"], "gait_per_joint": 2}}
     assert check_resume(stored, gait, tmp_path) == (2, ["collect.gait_per_joint"])
-    # ... and the MPC runs per design and the cloning budget of the iterations to come
+    # ... and the MPC runs per design, their DDP iterations and the cloning budget of the iterations to come
     budget = {**stored, "trajopt": {**stored["trajopt"], "runs_per_design": stored["trajopt"]["runs_per_design"] + 1},
               "bc": {**stored["bc"], "steps": 40, "max_seconds": 5.0}}
     with pytest.raises(TrainConfigError, match=r"differs in: bc\.max_seconds, bc\.steps, trajopt\.runs_per_design\)"):
         check_resume(stored, budget, tmp_path)  # not an extension
     assert check_resume(stored, {**budget, "iterations": 3}, tmp_path) == (
         2, ["bc.max_seconds", "bc.steps", "trajopt.runs_per_design"])
+    ddp = {**stored, "iterations": 3, "trajopt": {**stored["trajopt"], "iters_first": 24, "iters_after": 16}}
+    assert check_resume(stored, ddp, tmp_path) == (2, ["trajopt.iters_after", "trajopt.iters_first"])
     with pytest.raises(TrainConfigError, match=r"differs in: bc\.lr\)"):
         check_resume(stored, {**budget, "iterations": 3, "bc": {**budget["bc"], "lr": 0.1}}, tmp_path)
     with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
