@@ -113,7 +113,9 @@ class ModelConfig:
     mirror: bool = False
     """Also train on the left/right mirror image of every training episode (``policy.mirror``; a
     symmetric design's mirror episodes join its own, others' join their mirror design's when it is
-    trained). The paper: off. Validation stays on the held-out random rollouts, unmirrored."""
+    trained). The paper: off. Validation stays on the held-out random rollouts, unmirrored. With
+    PyBullet's rigid contacts the wheeled designs' mirror episodes are not runs of the simulated robot
+    (``policy.mirror``); runs48G10's tenth iteration measured a worse model and teacher on them with it on."""
     max_seq_len: int = 9
     """Longest predicted sequence of the curriculum."""
     seq_len_every: int = 1000

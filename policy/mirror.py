@@ -2,12 +2,16 @@
 
 A design's mirror image puts each body port's module on port 7 - k
 (``Design.mirror``); a bilaterally symmetric design (every training
-design) is its own mirror image. The physics is mirror-symmetric, so every
-MPC run has a mirror run that is just as good: reflect the world across
-its x-z plane and each module across its own y-z plane. Cloning both
+design) is its own mirror image. Where the physics is mirror-symmetric,
+every MPC run has a mirror run that is just as good: reflect the world
+across its x-z plane and each module across its own y-z plane. Cloning both
 teaches the policy to do the mirror of what it does for the mirrored goal
-(PyBullet shows the mapping exact up to contact-solver round-off:
-``tests/test_mirror.py``).
+(PyBullet shows the mapping exact up to contact-solver round-off on lwwnnl
+and wlnlww: ``tests/test_mirror.py``). PyBullet's rigid contacts are not
+symmetric on every design that stands on four or more points, though: the
+solver shares their indeterminate load out unevenly, so on the six-wheeler
+and the car, for example, a mirrored run is not a run of the simulated
+robot (``bench/mirror_symmetry.py``).
 
 Everything is linear per entry, ``x' = x[index] * sign + offset``:
 - floating base (world frame): y, roll, yaw, vy, wx, wz change sign;

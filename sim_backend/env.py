@@ -83,6 +83,20 @@ class SimConfig:
     """Links of the robot collide with each other (parent/child pairs never do, nor modules exempted by the catalog)."""
     visual_shapes: bool = False
     """Load the URDF's visual shapes (only a GUI or camera images need them; loading is 3x slower)."""
+    contact_stiffness: float | None = None
+    """Soft contacts: stiffness [N/m] of every contact link's (chassis, feet, wheels) contact with the ground.
+    None: PyBullet's rigid contacts, with which the load on a design standing on four or more points is
+    indeterminate and the solver shares it out unevenly and asymmetrically (wwwwww at rest: 52.6 N on the
+    rear-left wheel, 2.2 N on the rear-right one; ``bench/mirror_symmetry.py``). Not the paper's; no
+    shipped config or policy uses it."""
+    contact_damping: float = 300.0
+    """Damping [N s/m] of the soft contacts (only with ``contact_stiffness``)."""
+
+    def __post_init__(self) -> None:
+        if self.contact_stiffness is not None and not self.contact_stiffness > 0:
+            raise SimError(f"contact_stiffness {self.contact_stiffness!r}: give a positive stiffness [N/m], or None")
+        if not self.contact_damping >= 0:
+            raise SimError(f"contact_damping {self.contact_damping!r}: give a damping >= 0 [N s/m]")
 
 
 @dataclass(frozen=True)
@@ -204,6 +218,8 @@ class ModularEnv:
         }
         self._j = _Joints.of(self.design, [by_name[n] for n in self.joint_names], cfg.force_scale)
         links = {p.getJointInfo(self.body_id, i, physicsClientId=c)[12].decode(): i for i in by_name.values()}
+        self._link_names = {i: name for name, i in links.items()}
+        self._link_names[-1] = p.getBodyInfo(self.body_id, physicsClientId=c)[0].decode()
         self._apply_dynamics(links)
         if cfg.self_collision:
             self._exempt_module_pairs(links)
@@ -212,10 +228,13 @@ class ModularEnv:
     def _apply_dynamics(self, links: dict[str, int]) -> None:
         """Friction per contact link and damping per joint, from the catalog."""
         c = self._client
+        soft = self.config.contact_stiffness
         for fr in link_frictions(self.design):
             kw: dict[str, Any] = {"lateralFriction": fr.lateral}
             if fr.anisotropic is not None:
                 kw["anisotropicFriction"] = fr.anisotropic
+            if soft is not None:
+                kw.update(contactStiffness=float(soft), contactDamping=float(self.config.contact_damping))
             p.changeDynamics(self.body_id, links.get(fr.link, -1), physicsClientId=c, **kw)
         for j, damping in zip(self._j.index, self._j.damping, strict=True):
             p.changeDynamics(self.body_id, j, jointDamping=float(damping), physicsClientId=c)
@@ -375,6 +394,14 @@ class ModularEnv:
     def body_gyro(self) -> np.ndarray:
         """Angular rate in the body frame [rad/s] (what the IMU measures)."""
         return np.asarray(np.reshape(self._rot, (3, 3)).T @ self._base[9:12])
+
+    def ground_loads(self) -> dict[str, float]:
+        """Normal force [N] of the ground on each robot link touching it now, summed over its contact points."""
+        loads: dict[str, float] = {}
+        for cp in p.getContactPoints(self.body_id, self.ground_id, physicsClientId=self._client):
+            name = self._link_names[cp[3]]
+            loads[name] = loads.get(name, 0.0) + float(cp[9])
+        return loads
 
     def flat_state(self) -> np.ndarray:
         """All module states concatenated (``state_slices`` index it)."""

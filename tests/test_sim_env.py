@@ -334,3 +334,30 @@ def test_random_actions_keep_the_physics_finite_and_bounded_on_every_training_de
             assert np.all(np.abs(dq) <= env.vmax * 1.5 + 0.5), (name, dq)
             assert np.all(np.abs(tau) <= env.force_limit + 1e-6), (name, tau)
             assert isinstance(result.terminated, bool)
+
+
+def _loads_at_rest(name: str, config: SimConfig) -> tuple[dict[str, float], float]:
+    """Ground loads [N] after the reset and 12 zero-command steps, and the robot's weight [N]."""
+    with ModularEnv(Design.from_name(name), config=config) as env:
+        env.reset(seed=0)
+        _run(env, np.zeros(env.num_joints), 12)
+        c, b = env.client, env.body_id
+        mass = sum(p.getDynamicsInfo(b, i, physicsClientId=c)[0] for i in range(-1, p.getNumJoints(b, physicsClientId=c)))
+        return env.ground_loads(), mass * config.gravity
+
+
+def test_ground_loads_carry_the_robot_and_soft_contacts_share_them_out_evenly() -> None:
+    """Rigid contacts leave a six-wheeler's load to the solver (bench/mirror_symmetry.py); soft ones spread it."""
+    rigid, weight = _loads_at_rest("wwwwww", SimConfig())
+    soft, _ = _loads_at_rest("wwwwww", SimConfig(contact_stiffness=3e4, contact_damping=300.0))
+    wheels = {f"p{k}.wheel" for k in range(1, 7)}
+    assert set(rigid) == set(soft) == wheels
+    for loads in (rigid, soft):
+        assert sum(loads.values()) == pytest.approx(weight, rel=0.05)
+    # measured: rigid 1.1 to 52.6 N (rear-left 52.6, its mirror twin rear-right 2.2); soft 16.9 to 24.2 N
+    assert max(rigid.values()) > 10 * min(rigid.values())
+    assert max(soft.values()) < 2 * min(soft.values())
+    with pytest.raises(SimError, match="contact_stiffness"):
+        SimConfig(contact_stiffness=0.0)
+    with pytest.raises(SimError, match="contact_damping"):
+        SimConfig(contact_stiffness=1e4, contact_damping=-1.0)
