@@ -26,6 +26,12 @@ start, held): a model that only extrapolates velocities scores about that
 at one step and falls behind it over longer horizons, where the response
 to the actions has to carry the prediction.
 
+With ``--data DIR --by-goal`` the rollouts are MPC runs (a run's
+``iterN/trajopt``): the replay is reported per goal axis, for the runs whose
+goal is mostly along x, along y or a turn (:func:`replay_by_goal_axis`),
+each window start 10 steps apart. It answers whether the model is worse
+along the runs the teacher does badly than along the others.
+
 With ``--gait`` (designs with legs) it drives a scripted alternating gait
 in PyBullet, forward and backward along x (:func:`gait_response`): each
 leg's first joint swings along the body, its second lifts the foot during
@@ -45,6 +51,7 @@ mean (:func:`mpc_score`).
     python -m policy.model_probe --model runs/cpu/iter1/model --design wnwwnw --mpc --mpc-execute 5 --mpc-iters 12,9
     python -m policy.model_probe --model runs/cpu/iter1/model --design llllll --data runs/cpu/data/random
     python -m policy.model_probe --model runs/cpu/iter1/model --design llllll --gait
+    python -m policy.model_probe --model runs/cpu/iter3/model --design wnwwnw --data runs/cpu/iter3/trajopt --by-goal
 """
 
 from __future__ import annotations
@@ -63,9 +70,11 @@ from sim_backend import gaits
 
 if TYPE_CHECKING:
     from policy.data import Rollouts
+    from policy.goals import GoalLimits
+    from policy.trajdata import TrajData
 
 __all__ = ["ActionResponse", "action_response", "response_figures", "HorizonResponse", "rollout_response",
-           "GaitResponse", "gait_actions", "gait_response",
+           "GOAL_AXES", "goal_axis", "replay_by_goal_axis", "GaitResponse", "gait_actions", "gait_response",
            "mpc_score", "main"]
 
 
@@ -192,6 +201,32 @@ def rollout_response(model: torch.nn.Module, data: Rollouts, horizons: tuple[int
     return out
 
 
+GOAL_AXES = ("x", "y", "yaw")
+"""What a goal mostly asks for, as :func:`goal_axis` numbers it."""
+
+
+def goal_axis(goals: np.ndarray, limits: GoalLimits | None = None) -> np.ndarray:
+    """Per goal velocity ``[N, 3]`` (vx, vy, yaw rate), the index into :data:`GOAL_AXES` of its largest
+    component relative to its limit (the maximum speed for x and y, the maximum yaw rate for yaw)."""
+    from policy.goals import DEFAULT_LIMITS
+
+    lim = limits or DEFAULT_LIMITS
+    scale = np.array([lim.max_speed, lim.max_speed, lim.max_yaw_rate])
+    return np.argmax(np.abs(np.asarray(goals, dtype=float)) / scale, axis=1)
+
+
+def replay_by_goal_axis(model: torch.nn.Module, data: TrajData, horizons: tuple[int, ...] = (1, 9),
+                        every: int = 10) -> dict[str, list[HorizonResponse]]:
+    """:func:`rollout_response` on MPC runs, per goal axis (:func:`goal_axis`), with windows starting every
+    ``every`` steps of every run; axes without runs are left out."""
+    from policy.mbrl_model import as_rollouts
+
+    runs, axis = as_rollouts(data), goal_axis(data.goals)
+    starts = tuple(range(0, runs.actions.shape[1], every))
+    return {name: rollout_response(model, runs.select(np.nonzero(axis == k)[0]), horizons, starts, len(axis))
+            for k, name in enumerate(GOAL_AXES) if np.any(axis == k)}
+
+
 @dataclass(frozen=True)
 class GaitResponse:
     """Body displacement [x, y, yaw] under the scripted gait, forward and backward, in PyBullet and on the model."""
@@ -276,6 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--data", help="replay the recorded rollouts DIR/<design>.npz on the model (module docstring)")
     p.add_argument("--horizons", default="1,9,40", help="with --data: replay lengths in steps (default 1,9,40)")
+    p.add_argument("--by-goal", action="store_true",
+                   help="with --data: DIR holds MPC runs (RUN/iterN/trajopt); replay them per goal axis")
     p.add_argument("--gait", action="store_true", help="drive the scripted gait in PyBullet and on the model")
     p.add_argument("--mpc", action="store_true", help="also score MPC on the model on the six test goals")
     p.add_argument("--mpc-execute", type=int, default=10, choices=(1, 2, 4, 5, 10, 20),
@@ -294,6 +331,8 @@ def main(argv: list[str] | None = None) -> int:
         horizons = tuple(int(v) for v in args.horizons.split(","))
     except ValueError:
         horizons = ()
+    if args.by_goal and not args.data:
+        p.error("--by-goal replays MPC runs: give them with --data DIR (e.g. runs/cpu/iter3/trajopt)")
     if not horizons or min(horizons) < 1:
         p.error(f"--horizons {args.horizons!r}: give positive step counts, e.g. 1,9,40")
     torch.set_num_threads(1)
@@ -306,7 +345,16 @@ def main(argv: list[str] | None = None) -> int:
         design = Design.from_name(name)
         res = action_response(model, design, args.samples, args.steps)
         row: dict[str, object] = asdict(res)
-        if args.data:
+        by_goal: dict[str, list[HorizonResponse]] = {}
+        replay: list[HorizonResponse] = []
+        if args.data and args.by_goal:
+            from pathlib import Path
+
+            from policy.trajdata import load_trajdata
+
+            by_goal = replay_by_goal_axis(model, load_trajdata(Path(args.data) / f"{name}.npz"), horizons)
+            row["replay_by_goal"] = {axis: [asdict(r) for r in rs] for axis, rs in by_goal.items()}
+        elif args.data:
             from pathlib import Path
 
             from policy.data import load_rollouts
@@ -335,8 +383,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  gait, {gait.steps} steps forward / backward: x {gait.sim[0][0]:+.3f} / {gait.sim[1][0]:+.3f} m "
                       f"in PyBullet, {gait.model[0][0]:+.3f} / {gait.model[1][0]:+.3f} m on the model "
                       f"(gain {gait.gain_x:.2f})", flush=True)
-            for r in replay if args.data else []:
-                print(f"  replay H={r.horizon:<3d} ({r.windows} windows): gain x/y/yaw "
+            labelled = [("", r) for r in replay] + [(f"{a}-goal runs, ", r) for a, rs in by_goal.items() for r in rs]
+            for label, r in labelled:
+                print(f"  replay {label}H={r.horizon:<3d} ({r.windows} windows): gain x/y/yaw "
                       + " / ".join(f"{v:.2f}" for v in r.gain) + ", R2 " + " / ".join(f"{v:.2f}" for v in r.r2)
                       + "; velocity held: gain " + " / ".join(f"{v:.2f}" for v in r.persistence_gain)
                       + ", R2 " + " / ".join(f"{v:.2f}" for v in r.persistence_r2), flush=True)

@@ -13,7 +13,15 @@ from modules_hw.design import Design
 from policy.data import Rollouts
 from policy.gnn import GNNConfig
 from policy.model import DynamicsModel
-from policy.model_probe import action_response, gait_response, mpc_score, response_figures, rollout_response
+from policy.model_probe import (
+    action_response,
+    gait_response,
+    goal_axis,
+    mpc_score,
+    replay_by_goal_axis,
+    response_figures,
+    rollout_response,
+)
 from policy.train_model import build_core
 
 
@@ -104,6 +112,35 @@ def test_replay_uses_only_windows_that_stay_upright() -> None:
     flipped = Rollouts(design, data.states, data.actions, valid, data.dt)
     res = {r.horizon: r.windows for r in rollout_response(_still_model("wnwwnw"), flipped, (5,), (0, 10))}
     assert res == {5: 9}
+
+
+def test_replay_by_goal_axis_splits_mpc_runs_by_what_their_goal_mostly_asks_for() -> None:
+    from policy.trajdata import TrajData
+
+    # relative to the limits (0.314 m/s, 1.1 rad/s): x, y, yaw, yaw (0.5 rad/s beats 0.1 m/s), x
+    goals = np.array([[0.3, 0.1, 0.2], [-0.05, -0.2, 0.1], [0.0, 0.0, -1.0], [0.1, 0.0, 0.5], [-0.2, 0.1, 0.0]])
+    np.testing.assert_array_equal(goal_axis(goals), [0, 1, 2, 2, 0])
+    design = Design.from_name("wnwwnw")
+    drift = _drifting(design, episodes=5, steps=20)
+    runs = TrajData(design, drift.states, drift.actions, np.zeros_like(drift.actions), drift.valid, goals, drift.dt)
+    res = replay_by_goal_axis(_still_model("wnwwnw"), runs, horizons=(5,))
+    assert list(res) == ["x", "y", "yaw"]
+    assert [res[a][0].windows for a in res] == [2 * 2, 1 * 2, 2 * 2]  # runs per axis x starts 0 and 10
+    for rs in res.values():  # the same drifting runs as the unsplit replay: held velocity exact, still model 0
+        np.testing.assert_allclose(rs[0].persistence_gain, 1.0, atol=1e-5)
+        assert rs[0].gain == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+    k = [0, 4]  # only x-goal runs: the other axes are left out
+    x_only = TrajData(design, runs.states[k], runs.actions[k], runs.torques[k], runs.valid[k], goals[k], runs.dt)
+    assert list(replay_by_goal_axis(_still_model("wnwwnw"), x_only, (5,))) == ["x"]
+
+
+def test_probe_by_goal_needs_the_mpc_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    from policy.model_probe import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--model", "unused", "--design", "wnwwnw", "--by-goal"])
+    assert exc.value.code == 2
+    assert "--by-goal replays MPC runs: give them with --data DIR" in capsys.readouterr().err
 
 
 def test_probe_refuses_malformed_horizons(capsys: pytest.CaptureFixture[str]) -> None:
