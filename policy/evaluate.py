@@ -23,12 +23,15 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from modules_hw.design import Design
 from policy.goals import DEFAULT_LIMITS, GoalLimits, test_goal_velocities, velocity_to_displacement
+
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
 
 __all__ = [
     "METRIC_WEIGHTS",
@@ -139,6 +142,9 @@ class EvalSettings:
     run starts from the same settled rest pose, the simulation is deterministic and ``seed`` changes nothing."""
     seed: int = 0
     """With ``start_noise``: seed of the first test goal's start draw (+1 per goal)."""
+    sim: SimConfig | None = None
+    """The simulated world (None: ``SimConfig()``, rigid contacts, as in training); e.g. soft contacts
+    (``SimConfig(contact_stiffness=3e4)``) to see how much a policy depends on the contact model."""
 
 
 def evaluate_design(design: Design, controller: Controller, settings: EvalSettings) -> DesignResult:
@@ -148,7 +154,7 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
     scores: list[float] = []
     flips = 0
     goals = test_goal_velocities(settings.limits)
-    with ModularEnv(design, start_noise=settings.start_noise) as env:
+    with ModularEnv(design, start_noise=settings.start_noise, config=settings.sim) as env:
         for k, goal in enumerate(goals):
             states = env.reset(seed=settings.seed + k)
             observed = states

@@ -159,6 +159,23 @@ def test_eval_command_prints_json_and_writes_reports(tmp_path: Path) -> None:
     seed = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--seed", "3"],
                           capture_output=True, text=True, timeout=60)
     assert seed.returncode == 2 and "--seed changes nothing without --start-noise" in seed.stderr
+    soft = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--contact-stiffness",
+                           "-5"], capture_output=True, text=True, timeout=60)
+    assert soft.returncode == 2 and "--contact-stiffness: contact_stiffness -5.0: give a positive" in soft.stderr
+
+
+def test_soft_contacts_give_a_six_wheeler_the_load_that_rigid_ones_leave_to_the_solver() -> None:
+    """EvalSettings.sim is the world the runs happen in: one wheel driven alone spins the body only with
+    PyBullet's rigid contacts, which put 52.6 N on that wheel (rear-left) and 2.2 N on its mirror twin."""
+    from sim_backend.env import SimConfig
+
+    d = Design.from_name("wwwwww")
+    u = np.zeros(d.num_joints)
+    u[d.joint_names().index("p3.drive")] = 1.0
+    rigid = evaluate_design(d, lambda states, goal: u, EvalSettings(windows=2)).per_goal
+    soft = evaluate_design(d, lambda states, goal: u, EvalSettings(windows=2, sim=SimConfig(contact_stiffness=3e4)))
+    assert rigid[5] > 0.4 and rigid[2] < -0.4  # it turns clockwise: right for -yaw, wrong for +yaw (measured 0.57, -0.87)
+    assert max(abs(v) for v in soft.per_goal) < 0.05  # the five braked wheels hold it (measured 0.0)
 
 
 def test_shipped_policy_is_complete_and_runs() -> None:

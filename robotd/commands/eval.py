@@ -6,6 +6,7 @@
     robotd eval --policy runs/cpu/policy --designs all --workers 2 --out runs/cpu/eval --json
     robotd eval --policy runs/cpu/policy --designs train --also hc-mlp=runs/cpu/hc_mlp/policy
     robotd eval --policy robotd/assets/policy --designs train --no-mirror-average
+    robotd eval --policy robotd/assets/policy --designs train --contact-stiffness 30000
 
 Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
 the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each
@@ -14,6 +15,9 @@ writes ``eval.csv``, ``eval.md`` and a box plot ``eval.png`` of the training
 vs transfer designs to ``--out``, prints the markdown table (or, with
 ``--json``, the per-design values and set means). ``--mirror-average`` /
 ``--no-mirror-average`` override the checkpoint's inference setting.
+``--contact-stiffness`` evaluates in a world with soft ground contacts
+(policies train with PyBullet's rigid ones): how much does the policy depend
+on the contact model?
 """
 
 from __future__ import annotations
@@ -42,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                    help="average each action with the mirror image of the action for the mirrored situation "
                         "(policy.runtime.PolicyRunner.act); default: the checkpoint's inference.mirror_average")
+    p.add_argument("--contact-stiffness", type=float, default=None, metavar="N_PER_M",
+                   help="evaluate with soft ground contacts of this stiffness (sim_backend SimConfig."
+                        "contact_stiffness) instead of PyBullet's rigid ones, which every policy trains with")
     p.add_argument("--json", action="store_true", help="print per-design values and set means as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -84,7 +91,15 @@ def run(args: argparse.Namespace) -> int:
     policies = {"policy": args.policy, **_others(args.also)}
     for path in policies.values():
         read_manifest(path, kind="policy")  # a clear error before any simulation starts
-    settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0)
+    sim = None
+    if args.contact_stiffness is not None:
+        from sim_backend.env import SimConfig, SimError
+
+        try:
+            sim = SimConfig(contact_stiffness=args.contact_stiffness)
+        except SimError as exc:
+            raise ConfigError(f"--contact-stiffness: {exc}") from exc
+    settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0, sim=sim)
     workers = default_workers(args.workers)
     results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average), settings, workers,
                                        not args.quiet)
