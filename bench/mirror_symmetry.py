@@ -92,7 +92,7 @@ def main() -> None:
             errors[label].append(err)
             print(f"{name:8s} {label:18s} {min(loads.values()):9.1f} / {max(loads.values()):6.1f} {twin:>13s} "
                   f"{err:13.4f}", flush=True)
-    rigid, soft = errors["rigid"], errors[settings[1][0]] if len(settings) > 1 else errors["rigid"]
+    rigid, soft = errors["rigid"], errors[settings[1][0]]
     print(f"mirror_error_ratio_rigid_vs_soft: {statistics.fmean(r / s for r, s in zip(rigid, soft, strict=True)):.2f}")
 
 

@@ -53,15 +53,15 @@ def train_baseline(cfg: MBRLConfig, run_dir: Path, arch: str, iteration: int | S
     names = list(cfg.designs)
     data = [bc_pairs(TrajData.concat([load_trajdata(run_dir / f"iter{i}" / "trajopt" / f"{n}.npz") for i in its]),
                      cfg.bc) for n in names]
-    iteration = its[-1]
-    torch.manual_seed(cfg.seed + 100 + iteration)
+    last = its[-1]  # seeds and the manifest's iteration, as for one iteration
+    torch.manual_seed(cfg.seed + 100 + last)
     net = build_core(arch, DEFAULT_CATALOG, names, cfg.bc.gnn(),
                      layouts.policy_in_dims(DEFAULT_CATALOG), layouts.policy_out_dims(DEFAULT_CATALOG))
-    result = train_bc(net, data, cfg.bc, seed=cfg.seed + iteration, progress=progress)  # type: ignore[arg-type]
+    result = train_bc(net, data, cfg.bc, seed=cfg.seed + last, progress=progress)  # type: ignore[arg-type]
     manifest = make_manifest(
         "policy", arch, DEFAULT_CATALOG, cfg.bc.gnn(), dt=DEFAULT_LIMITS.dt,
         goal_limits={"max_speed": DEFAULT_LIMITS.max_speed, "max_yaw_rate": DEFAULT_LIMITS.max_yaw_rate},
-        designs=names, trained=True, iteration=iteration, cloned_iterations=list(its), train_config=config_to_dict(cfg),
+        designs=names, trained=True, iteration=last, cloned_iterations=list(its), train_config=config_to_dict(cfg),
         bc={"train_loss": result.train_loss, "val_loss": result.val_loss, "val_u_mse": result.val_u_mse,
             "pairs": result.pairs, "steps": result.steps},
     )

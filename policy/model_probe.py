@@ -59,6 +59,7 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -348,15 +349,11 @@ def main(argv: list[str] | None = None) -> int:
         by_goal: dict[str, list[HorizonResponse]] = {}
         replay: list[HorizonResponse] = []
         if args.data and args.by_goal:
-            from pathlib import Path
-
             from policy.trajdata import load_trajdata
 
             by_goal = replay_by_goal_axis(model, load_trajdata(Path(args.data) / f"{name}.npz"), horizons)
             row["replay_by_goal"] = {axis: [asdict(r) for r in rs] for axis, rs in by_goal.items()}
         elif args.data:
-            from pathlib import Path
-
             from policy.data import load_rollouts
 
             replay = rollout_response(model, load_rollouts(Path(args.data), [name])[name], horizons)
