@@ -77,7 +77,7 @@ def evaluate_baseline(cfg: MBRLConfig, ckpt: Path, arch: str, designs: str | Non
     names = design_set(spec)
     if arch == "trunk-mlp":
         names = [n for n in names if n in cfg.designs]
-    settings = EvalSettings(windows=cfg.eval.windows, seed=cfg.seed)
+    settings = EvalSettings(windows=cfg.eval.windows, seed=cfg.seed, sim=cfg.sim.world())
     results = evaluate_designs(names, CheckpointPolicy(ckpt), settings, default_workers(cfg.eval.workers), progress)
     eval_report.write_all(results, ckpt.parent / f"{arch}-eval", label=arch)
     return eval_report.to_json(results)

@@ -143,8 +143,15 @@ class EvalSettings:
     seed: int = 0
     """With ``start_noise``: seed of the first test goal's start draw (+1 per goal)."""
     sim: SimConfig | None = None
-    """The simulated world (None: ``SimConfig()``, rigid contacts, as in training); e.g. soft contacts
-    (``SimConfig(contact_stiffness=3e4)``) to see how much a policy depends on the contact model."""
+    """The simulated world (None: ``SimConfig()``, rigid contacts); a training run evaluates in its
+    ``[sim]`` world, ``robotd eval`` in the world the policy was trained in unless told otherwise, e.g.
+    soft contacts (``SimConfig(contact_stiffness=3e4)``) to see how much a policy depends on the contact model."""
+
+    def world(self) -> SimConfig:
+        """The simulator settings the runs use."""
+        from sim_backend.env import SimConfig
+
+        return self.sim or SimConfig()
 
 
 def evaluate_design(design: Design, controller: Controller, settings: EvalSettings) -> DesignResult:

@@ -22,6 +22,7 @@ from policy import eval_report
 from policy.checkpoint import load_checkpoint, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs
 from policy.mbrl import CheckpointPolicy
+from policy.mbrl_config import sim_of_manifest
 from policy.torch_setup import configure_torch
 
 
@@ -30,10 +31,12 @@ def export(src: Path, out: Path, mirror_average: bool, designs: str = "all", wor
     """Write ``src`` to ``out`` with the inference settings and its evaluation; the set means."""
     net, manifest = load_checkpoint(src, kind="policy")
     manifest["inference"] = {**manifest.get("inference", {}), "mirror_average": mirror_average}
-    results = evaluate_designs(design_set(designs), CheckpointPolicy(src, mirror_average), EvalSettings(),
+    settings = EvalSettings(sim=sim_of_manifest(manifest))  # the world the policy was trained in
+    results = evaluate_designs(design_set(designs), CheckpointPolicy(src, mirror_average), settings,
                                default_workers(workers), progress)
     manifest["evaluation"] = {
-        **eval_report.to_json(results), "designs_spec": designs, "windows": EvalSettings().windows,
+        **eval_report.to_json(results), "designs_spec": designs, "windows": settings.windows,
+        "world": settings.world().describe(),
         "command": f"robotd eval --policy {out} --designs {designs}",
     }
     manifest["exported_from"] = str(src)

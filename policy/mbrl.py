@@ -20,7 +20,8 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
 An interrupted run started again with the same config resumes at the first
 unfinished stage; a config that differs only in more ``iterations`` extends
 a run, finished or not; per-iteration metrics go to ``metrics.csv``/``.png``,
-seconds per stage to ``timing.csv``/``.md``.
+seconds per stage to ``timing.csv``/``.md``. Every stage simulates the world of
+the config's ``[sim]`` table (rigid contacts unless it sets a contact stiffness).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from policy.policy_net import build_policy
 from policy.rundir import RunDir, atomic_write_text
 from policy.torch_setup import configure_torch
 from policy.trajdata import TrajData, load_trajdata, save_trajdata
+from sim_backend.env import SimConfig
 from sim_backend.gaits import has_legs
 
 __all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "RESUME_MAY_CHANGE", "finalise",
@@ -120,7 +122,7 @@ class Loop:
         c = self.cfg.collect
         files = collect(self.names, c.rollouts_per_joint, self.run.path / "data" / "random",
                         workers=default_workers(c.workers), seed=self.cfg.seed, T=c.steps,
-                        show_progress=self.progress, knot_every=c.knot_every)
+                        show_progress=self.progress, knot_every=c.knot_every, sim=self.cfg.sim.world())
         files += self._extra()
         joints = {d: Design.from_name(d).num_joints for d in self.names}
         n = sum(c.rollouts_per_joint * j for j in joints.values())
@@ -141,7 +143,8 @@ class Loop:
         c = self.cfg.collect
         return [path for family, out, names, k in self._extra_dirs()
                 for path in collect(names, k, out, workers=default_workers(c.workers), seed=self.cfg.seed,
-                                    T=c.steps, show_progress=self.progress, actions=family)]
+                                    T=c.steps, show_progress=self.progress, actions=family,
+                                    sim=self.cfg.sim.world())]
 
     def model(self, i: int) -> dict[str, Any]:
         self._extra()  # a no-op once collected; an extension that adds them collects them here
@@ -159,7 +162,7 @@ class Loop:
             goals = sample_goal_velocities(rng, t.runs_per_design, stratified=t.stratified_goals)
             tasks.append(_TrajTask(n, goals, self._starts(i, n, rng, goals), int(rng.integers(2**31)), t,
                                    self.model_path(i), self.policy_path(i - 1) if i > 1 else None,
-                                   self.traj_path(i, n)))
+                                   self.traj_path(i, n), self.cfg.sim.world()))
         workers = default_workers(t.workers)
         if workers <= 1:
             outs = [_trajopt_design(task) for task in self._bar(tasks, f"trajopt {i}")]
@@ -185,7 +188,8 @@ class Loop:
         if t.start_states == "student":
             design = Design.from_name(name)
             drive = CheckpointPolicy(self.policy_path(i - 1))(design)
-            picked = student_starts(design, drive, goals[:n_re], t.replans * t.execute, rng, t.start_joint_noise)
+            picked = student_starts(design, drive, goals[:n_re], t.replans * t.execute, rng, t.start_joint_noise,
+                                    sim=self.cfg.sim.world())
         else:
             earlier = TrajData.concat([load_trajdata(self.traj_path(k, name)) for k in range(1, i)])
             picked = resample_starts(rng, earlier, n_re, t.start_joint_noise)
@@ -244,6 +248,7 @@ class _TrajTask:
     model: Path
     policy: Path | None
     out: Path
+    sim: SimConfig
 
 
 def _trajopt_design(task: _TrajTask) -> dict[str, Any]:
@@ -258,7 +263,7 @@ def _trajopt_design(task: _TrajTask) -> dict[str, Any]:
         policy = load_checkpoint(task.policy, kind="policy")[0]
         seeder = policy_seeder(policy, model, design, task.cfg.horizon)
     planner = _planner(model, design, task.cfg)
-    res = run_mpc(design, task.goals, planner, task.cfg, seeder, task.starts, seed=task.seed)
+    res = run_mpc(design, task.goals, planner, task.cfg, seeder, task.starts, seed=task.seed, sim=task.sim)
     save_trajdata(res.data, task.out)
     seconds = {**res.seconds, **{f"ddp_{k}": v for k, v in getattr(planner, "timings", {}).items()}}
     return {"design": task.design, "scores": _run_scores(res.data), "cost": float(np.mean(res.plan_cost)),
@@ -277,7 +282,7 @@ def _run_scores(data: TrajData) -> list[float]:
 
 
 def _evaluate(policy: Path, names: list[str], cfg: MBRLConfig, progress: bool) -> list[Any]:
-    settings = EvalSettings(windows=cfg.eval.windows, seed=cfg.seed)
+    settings = EvalSettings(windows=cfg.eval.windows, seed=cfg.seed, sim=cfg.sim.world())
     return evaluate_designs(names, CheckpointPolicy(policy), settings, default_workers(cfg.eval.workers), progress)
 
 
@@ -304,6 +309,7 @@ def finalise(run_dir: Path, cfg: MBRLConfig, progress: bool = True, designs: str
     net, manifest = load_checkpoint(src, kind="policy")
     manifest["evaluation"] = {
         **eval_report.to_json(results), "designs_spec": spec, "windows": cfg.eval.windows,
+        "world": cfg.sim.world().describe(),
         "command": f"robotd eval --policy {run.path / 'policy'} --designs {spec}",
     }
     manifest["source_iteration"] = best

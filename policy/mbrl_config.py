@@ -1,7 +1,7 @@
 """Configuration of the MBRL training run (``robotd train --config FILE``).
 
 A TOML file with top-level keys of :class:`MBRLConfig` and one table per
-section (``[collect]``, ``[model]``, ``[trajopt]``, ``[bc]``, ``[eval]``).
+section (``[sim]``, ``[collect]``, ``[model]``, ``[trajopt]``, ``[bc]``, ``[eval]``).
 Every key is optional (defaults are the paper's numbers where it gives
 them); unknown keys are errors, so a typo never goes unnoticed.
 ``configs/paper.toml`` holds the paper's sizes, ``configs/cpu.toml`` a run
@@ -23,14 +23,18 @@ import textwrap
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from modules_hw.design import DesignError, design_set
 from modules_hw.errors import RobotdError
 from policy.gnn import GNNConfig
 
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
+
 __all__ = [
     "TrainConfigError",
+    "SimSection",
     "CollectConfig",
     "ModelConfig",
     "TrajOptConfig",
@@ -42,11 +46,47 @@ __all__ = [
     "resolve_toml",
     "dump_toml",
     "config_to_dict",
+    "sim_of_manifest",
 ]
 
 
 class TrainConfigError(RobotdError, ValueError):
     """A training configuration that is missing, malformed or inconsistent."""
+
+
+@dataclass(frozen=True)
+class SimSection:
+    """The simulated world of the whole run (``[sim]``): the random rollouts, the MPC runs, the student's
+    start states and every evaluation happen in it, and it is fixed for the life of a run (an extension
+    may not change it, and a model fit refuses rollouts recorded in another world). The checkpoint
+    manifest keeps it in ``train_config.sim``, so ``robotd eval`` and the simulated demo use the world a
+    policy was trained in."""
+
+    contact_stiffness: float = 0.0
+    """Soft ground contacts: stiffness [N/m] (``sim_backend.env.SimConfig.contact_stiffness``). 0: PyBullet's
+    rigid contacts, the paper's (and the shipped policy's)."""
+    contact_damping: float = 300.0
+    """Damping of the soft contacts [N s/m] (only with a stiffness)."""
+
+    def __post_init__(self) -> None:
+        if not self.contact_stiffness >= 0:
+            raise TrainConfigError(f"sim.contact_stiffness must be >= 0 [N/m] (0: rigid contacts), "
+                                   f"got {self.contact_stiffness!r}")
+        if not self.contact_damping >= 0:
+            raise TrainConfigError(f"sim.contact_damping must be >= 0 [N s/m], got {self.contact_damping!r}")
+
+    def world(self) -> SimConfig:
+        """The simulator settings of this world."""
+        from sim_backend.env import SimConfig
+
+        return SimConfig(contact_stiffness=self.contact_stiffness or None, contact_damping=self.contact_damping)
+
+
+def sim_of_manifest(manifest: dict[str, Any]) -> SimConfig:
+    """The world a checkpoint was trained in (its ``sim``, else its ``train_config.sim``; rigid contacts, the
+    world of every checkpoint written before ``[sim]`` existed, when it has neither)."""
+    stored = manifest.get("sim") or (manifest.get("train_config") or {}).get("sim") or {}
+    return _build(SimSection, stored, "checkpoint manifest train_config [sim]").world()
 
 
 @dataclass(frozen=True)
@@ -262,6 +302,7 @@ class MBRLConfig:
     """Seed of every random choice in the run."""
     threads: int = 2
     """torch threads in the main process."""
+    sim: SimSection = field(default_factory=SimSection)
     collect: CollectConfig = field(default_factory=CollectConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)

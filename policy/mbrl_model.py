@@ -31,11 +31,12 @@ import torch
 
 from modules_hw.catalog import DEFAULT_CATALOG
 from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
-from policy.data import Rollouts, load_rollouts
+from policy.data import DataError, Rollouts, load_rollouts
 from policy.mbrl_config import MBRLConfig
 from policy.model import DynamicsModel
 from policy.train_model import Batch, ModelTrainer, TrainConfig, build_core, make_batch
 from policy.trajdata import TrajData
+from sim_backend.env import SimConfig, SimError
 
 __all__ = ["fit_model", "as_rollouts", "merge_rollouts", "mirror_rollouts", "with_mirror_episodes", "MixedTrainer",
            "CHECKPOINT_SECONDS"]
@@ -151,6 +152,24 @@ def _train(trainer: ModelTrainer, steps: int, max_seconds: float, progress: bool
     return trainer.validate()
 
 
+def _check_world(world: SimConfig, data: Mapping[Path, Mapping[str, Rollouts]]) -> None:
+    """Raise DataError when a rollout file was recorded in another simulated world than the run's ``[sim]``."""
+    for directory, rollouts in data.items():
+        for name, r in rollouts.items():
+            stored = r.meta.get("sim")
+            if not isinstance(stored, dict):
+                continue  # written without simulator settings (synthetic data)
+            try:
+                recorded = SimConfig.from_dict(stored, f"{directory}/{name}.npz")
+            except SimError as exc:
+                raise DataError(str(exc)) from None
+            if recorded != world:
+                raise DataError(
+                    f"{directory}/{name}.npz was recorded with {recorded.describe()}, but the run's [sim] is "
+                    f"{world.describe()}; a run keeps one world: collect its data again in a new run directory"
+                )
+
+
 def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, TrajData]],
               previous: Path | None, out: Path, seed: int, progress: bool = True,
               extra_dirs: Mapping[Path, Sequence[str]] | None = None) -> dict[str, Any]:
@@ -162,6 +181,7 @@ def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, 
     names = list(cfg.designs)
     random = load_rollouts(random_dir, names)
     more = [load_rollouts(d, [n for n in held if n in names]) for d, held in (extra_dirs or {}).items()]
+    _check_world(cfg.sim.world(), {random_dir: random, **dict(zip(extra_dirs or {}, more, strict=True))})
     train, val = {}, {}
     for n in names:
         tr, va = random[n].split(0.1, seed=cfg.seed)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -26,6 +27,9 @@ from policy.evaluate import Controller
 from policy.goals import DEFAULT_LIMITS, GoalLimits, velocity_to_displacement
 from policy.mbrl_config import TrajOptConfig
 from policy.trajdata import TrajData
+
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
 
 __all__ = ["SeedFn", "PlanFn", "MPCResult", "run_mpc", "resample_starts", "student_starts", "shift_plan"]
 
@@ -69,13 +73,14 @@ def resample_starts(
 
 def student_starts(
     design: Design, controller: Controller, goal_velocities: np.ndarray, steps: int,
-    rng: np.random.Generator, joint_noise: float,
+    rng: np.random.Generator, joint_noise: float, sim: SimConfig | None = None,
 ) -> np.ndarray:
     """Start states ``[n, S]`` where the student drove the robot: one per goal, from the policy's own run.
 
     For each goal the policy (the action applied one step late, as in evaluation) drives ``design``
     in PyBullet from the settled rest pose for a uniformly drawn 1..``steps`` steps; the start is the
-    state it reached, moved to the origin with joint noise as in :func:`resample_starts`. So the MPC
+    state it reached, moved to the origin with joint noise as in :func:`resample_starts`. ``sim``: the
+    simulated world (default ``SimConfig()``). So the MPC
     teacher labels the states its student reaches (as DAgger does), pursuing the same goal. A row is NaN
     (start from rest) when the robot had flipped by then.
     """
@@ -83,7 +88,7 @@ def student_starts(
 
     stop = rng.integers(1, steps + 1, size=len(goal_velocities))
     reached, upright = [], []
-    with ModularEnv(design) as env:
+    with ModularEnv(design, config=sim) as env:
         for goal, k in zip(np.asarray(goal_velocities, float), stop, strict=True):
             states = observed = env.reset(seed=0)
             flipped = False
@@ -134,12 +139,14 @@ def run_mpc(
     starts: np.ndarray | None = None,
     seed: int = 0,
     limits: GoalLimits = DEFAULT_LIMITS,
+    sim: SimConfig | None = None,
 ) -> MPCResult:
-    """Run ``len(goal_velocities)`` MPC runs of ``design`` in PyBullet (see the module docstring)."""
+    """Run ``len(goal_velocities)`` MPC runs of ``design`` in PyBullet (see the module docstring), in the
+    world ``sim`` (default ``SimConfig()``)."""
     from sim_backend.env import ModularEnv
 
     n_runs = len(goal_velocities)
-    envs = [ModularEnv(design) for _ in range(n_runs)]
+    envs = [ModularEnv(design, config=sim) for _ in range(n_runs)]
     try:
         return _run(design, envs, goal_velocities, plan, cfg, seed_fn, starts, seed, limits)
     finally:

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from types import TracebackType
 from typing import Any
 
@@ -97,6 +97,30 @@ class SimConfig:
             raise SimError(f"contact_stiffness {self.contact_stiffness!r}: give a positive stiffness [N/m], or None")
         if not self.contact_damping >= 0:
             raise SimError(f"contact_damping {self.contact_damping!r}: give a damping >= 0 [N s/m]")
+
+    @property
+    def soft_contacts(self) -> bool:
+        """Whether the ground contacts are soft (``contact_stiffness`` set)."""
+        return self.contact_stiffness is not None
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "sim settings") -> SimConfig:
+        """The config of a stored ``dataclasses.asdict`` form (rollout files' ``meta["sim"]``).
+
+        Keys it lacks take their defaults: fields added since (the contact settings) default to the world
+        such files were made in. An unknown key raises SimError naming it.
+        """
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise SimError(f"{where}: unknown simulator setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return cls(**data)
+
+    def describe(self) -> str:
+        """One line naming the contact model, for logs and reports."""
+        if self.contact_stiffness is None:
+            return "rigid contacts"
+        return f"soft contacts ({self.contact_stiffness:g} N/m, {self.contact_damping:g} N s/m)"
 
 
 @dataclass(frozen=True)

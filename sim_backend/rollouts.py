@@ -61,7 +61,7 @@ from tqdm import tqdm
 
 from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design
-from sim_backend.env import ModularEnv, SimConfig, state_slices
+from sim_backend.env import ModularEnv, SimConfig, SimError, state_slices
 from sim_backend.gaits import GAIT_GAIN, gait_actions, has_legs, is_leg, random_gait_params
 
 log = logging.getLogger(__name__)
@@ -172,7 +172,7 @@ def rollout(env: ModularEnv, rng: np.random.Generator, T: int = 100, knot_every:
 
 # -- worker processes ---------------------------------------------------------------
 
-_ENVS: dict[tuple[str, bool], ModularEnv] = {}
+_ENVS: dict[tuple[str, bool, SimConfig], ModularEnv] = {}
 _MAX_ENVS = 4
 """Envs a worker keeps (tasks come design by design, so older ones are rarely needed again)."""
 
@@ -188,15 +188,17 @@ class _Task:
     start_noise: bool
     knot_every: tuple[int, ...] = (10,)
     actions: str = "spline"
+    sim: SimConfig = SimConfig()
 
 
 def _run_task(task: _Task) -> tuple[_Task, tuple[np.ndarray, ...]]:
-    key = (task.design_json, task.start_noise)
+    key = (task.design_json, task.start_noise, task.sim)
     env = _ENVS.get(key)
     if env is None:
         if len(_ENVS) >= _MAX_ENVS:
             _ENVS.pop(next(iter(_ENVS))).close()
-        env = _ENVS[key] = ModularEnv(Design.from_json(task.design_json), start_noise=task.start_noise)
+        env = _ENVS[key] = ModularEnv(Design.from_json(task.design_json), start_noise=task.start_noise,
+                                      config=task.sim)
     knots = task.knot_every
     parts = [rollout(env, _rollout_rng(task.seed, task.label, i), task.T, knots[i % len(knots)], task.actions)
              for i in range(task.start, task.stop)]
@@ -228,12 +230,14 @@ def collect(
     start_noise: bool = True,
     knot_every: int | Sequence[int] = 10,
     actions: str = "spline",
+    sim: SimConfig | None = None,
 ) -> list[Path]:
     """Collect ``rollouts_per_joint x num_joints`` random rollouts per design; return the files written.
 
     ``knot_every``: spline knot spacing in control steps, or several cycled over
     the rollout index (module docstring). ``actions``: the action family, one of
-    :data:`ACTION_FAMILIES` (``knot_every`` applies to "spline" only).
+    :data:`ACTION_FAMILIES` (``knot_every`` applies to "spline" only). ``sim``: the
+    simulated world (default ``SimConfig()``, rigid contacts), recorded in each file.
 
     A design whose file in ``out_dir`` was collected with the same settings
     (the meta: seed, T, start noise, knot spacing, catalog, simulator) keeps
@@ -258,11 +262,12 @@ def collect(
     if actions == "gait" and (legless := [d.label() for d in ds if not has_legs(d)]):
         raise ValueError(f"the gait action family needs legs; {', '.join(legless)} has none")
     nproc = workers or os.cpu_count() or 1
+    world = sim or SimConfig()
     pending = {d.to_json(): _Pending(d, rollouts_per_joint * d.num_joints,
-                                     _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots, actions)))
+                                     _existing(design_file(out, d), _meta(d, seed, T, start_noise, knots, actions, world)))
                for d in ds}
     tasks = [
-        _Task(d.to_json(), d.label(), s, min(s + chunk, p.n), seed, T, start_noise, knots, actions)
+        _Task(d.to_json(), d.label(), s, min(s + chunk, p.n), seed, T, start_noise, knots, actions, world)
         for d in ds
         for p in [pending[d.to_json()]]
         for chunk in [max(1, min(CHUNK, (p.n - p.filled) // (4 * nproc)))]
@@ -276,7 +281,8 @@ def collect(
             bar.update(task.stop - task.start)
             if done:
                 p = pending.pop(task.design_json)
-                written.append(p.save(design_file(out, p.design), _meta(p.design, seed, T, start_noise, knots, actions)))
+                meta = _meta(p.design, seed, T, start_noise, knots, actions, world)
+                written.append(p.save(design_file(out, p.design), meta))
                 bar.set_postfix_str(p.design.label()[:20])
     return written
 
@@ -311,6 +317,12 @@ def _existing(path: Path, meta: dict[str, Any]) -> tuple[np.ndarray, ...] | None
         log.warning("%s: cannot be read (%s); collecting it afresh", path, exc)
         return None
     meta = json.loads(json.dumps(meta))  # as stored: tuples become lists
+    try:  # settings added to SimConfig since the file was written take their defaults, as they did then
+        stored = old.meta.get("sim")
+        old.meta["sim"] = asdict(SimConfig.from_dict(stored)) if isinstance(stored, dict) else stored
+    except (SimError, TypeError) as exc:
+        log.warning("%s: unreadable simulator settings (%s); collecting it afresh", path, exc)
+        return None
     differs = sorted(k for k in meta if old.meta.get(k) != meta[k])
     if differs:
         log.warning("%s: collected with other settings (%s); collecting it afresh", path, ", ".join(differs))
@@ -349,10 +361,10 @@ class _Pending:
 
 
 def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int, ...] = (10,),
-          actions: str = "spline") -> dict[str, Any]:
+          actions: str = "spline", sim: SimConfig | None = None) -> dict[str, Any]:
     """A file's meta; "actions" is recorded only for a family other than the paper's splines (older files
     have none and stay valid), and the gait family's settings with it."""
-    slices, cfg = state_slices(design), SimConfig()
+    slices, cfg = state_slices(design), sim or SimConfig()
     joints = [j for m in design.modules for j in design.catalog[m.type].joints]
     return {
         "format": FORMAT,
@@ -372,7 +384,7 @@ def _meta(design: Design, seed: int, T: int, start_noise: bool, knots: tuple[int
         "start_noise": start_noise,
         "knot_every": list(knots),
         "catalog": design.catalog.to_json(),
-        "sim": asdict(SimConfig()),
+        "sim": asdict(cfg),
         **({"actions": actions} if actions != "spline" else {}),
         **({"gait": {"segment": GAIT_SEGMENT, "noise": GAIT_NOISE, "gain": GAIT_GAIN}} if actions == "gait" else {}),
     }

@@ -17,7 +17,7 @@ import pytest
 
 from modules_hw.design import Design
 from policy.mbrl import run_from_config
-from policy.mbrl_config import TrainConfigError, config_to_dict, load_config
+from policy.mbrl_config import SimSection, TrainConfigError, config_to_dict, load_config
 from policy.runtime import PolicyRunner
 from sim_backend.rollouts import load_rollouts
 
@@ -407,6 +407,11 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     assert load_config(root / "cpu_beta_runs48_gait_long10.toml") == replace(
         long9, iterations=10, model=replace(long9.model, mirror=True),
         trajopt=replace(long9.trajopt, runs_per_design=144))
+    # the same recipe from nothing in a world with soft contacts; every other config keeps rigid ones
+    assert load_config(root / "cpu_soft.toml") == replace(gait_long48, sim=SimSection(contact_stiffness=30000.0))
+    soft = [p.name for p in root.glob("*.toml") if p.name not in ("robot.example.toml", "cpu_soft.toml")
+             and load_config(p).sim != SimSection()]
+    assert not soft, soft
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
     from policy.mbrl import resolved_config_text
 

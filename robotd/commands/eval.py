@@ -15,9 +15,11 @@ writes ``eval.csv``, ``eval.md`` and a box plot ``eval.png`` of the training
 vs transfer designs to ``--out``, prints the markdown table (or, with
 ``--json``, the per-design values and set means). ``--mirror-average`` /
 ``--no-mirror-average`` override the checkpoint's inference setting.
-``--contact-stiffness`` evaluates in a world with soft ground contacts
-(policies train with PyBullet's rigid ones): how much does the policy depend
-on the contact model?
+The runs simulate the world the policy was trained in (its manifest's
+``train_config.sim``: PyBullet's rigid contacts for the shipped policy);
+``--contact-stiffness N`` evaluates with soft ground contacts of N N/m
+instead (0: rigid): how much does the policy depend on the contact model?
+The world used is printed to stderr.
 """
 
 from __future__ import annotations
@@ -26,6 +28,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
 
 HELP = "evaluate a policy checkpoint with the velocity-matching metric on designs in PyBullet"
 
@@ -48,7 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(policy.runtime.PolicyRunner.act); default: the checkpoint's inference.mirror_average")
     p.add_argument("--contact-stiffness", type=float, default=None, metavar="N_PER_M",
                    help="evaluate with soft ground contacts of this stiffness (sim_backend SimConfig."
-                        "contact_stiffness) instead of PyBullet's rigid ones, which every policy trains with")
+                        "contact_stiffness; 0: PyBullet's rigid ones) instead of the world the policy was "
+                        "trained in (its manifest's train_config.sim)")
     p.add_argument("--json", action="store_true", help="print per-design values and set means as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -75,6 +82,23 @@ def _others(items: list[str]) -> dict[str, Path]:
     return out
 
 
+def _world(manifest: dict[str, Any], stiffness: float | None) -> SimConfig:
+    """The simulated world: ``--contact-stiffness`` when given (0: rigid), else the policy's training world."""
+    from policy.mbrl_config import TrainConfigError, sim_of_manifest
+    from robotd.errors import ConfigError
+    from sim_backend.env import SimConfig, SimError
+
+    if stiffness is None:
+        try:
+            return sim_of_manifest(manifest)
+        except TrainConfigError as exc:
+            raise ConfigError(f"--policy: {exc}") from exc
+    try:
+        return SimConfig(contact_stiffness=stiffness or None)
+    except SimError as exc:
+        raise ConfigError(f"--contact-stiffness: {exc}") from exc
+
+
 def run(args: argparse.Namespace) -> int:
     from policy import eval_report
     from policy.checkpoint import read_manifest
@@ -89,16 +113,12 @@ def run(args: argparse.Namespace) -> int:
                           "settled rest pose and the simulation is deterministic")
     names = _designs(args.designs)
     policies = {"policy": args.policy, **_others(args.also)}
-    for path in policies.values():
-        read_manifest(path, kind="policy")  # a clear error before any simulation starts
-    sim = None
-    if args.contact_stiffness is not None:
-        from sim_backend.env import SimConfig, SimError
-
-        try:
-            sim = SimConfig(contact_stiffness=args.contact_stiffness)
-        except SimError as exc:
-            raise ConfigError(f"--contact-stiffness: {exc}") from exc
+    manifests = {label: read_manifest(path, kind="policy")  # a clear error before any simulation starts
+                 for label, path in policies.items()}
+    sim = _world(manifests["policy"], args.contact_stiffness)
+    print(f"evaluating with {sim.describe()}"
+          f"{'' if args.contact_stiffness is not None else ' (the world the policy was trained in)'}",
+          file=sys.stderr)
     settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0, sim=sim)
     workers = default_workers(args.workers)
     results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average), settings, workers,
