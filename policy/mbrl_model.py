@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -220,7 +221,7 @@ def fit_model(cfg: MBRLConfig, random_dir: Path, earlier: Sequence[Mapping[str, 
     model.train()
 
     def manifest(validation: Mapping[str, Any]) -> dict[str, Any]:
-        return make_manifest("model", "gnn", DEFAULT_CATALOG, cfg.model.gnn(), designs=names,
+        return make_manifest("model", "gnn", DEFAULT_CATALOG, cfg.model.gnn(), designs=names, sim=asdict(cfg.sim),
                              normalisation={"enabled": True}, train=tcfg.to_json(), step=trainer.step,
                              validation={"error": validation.get("error"), "baseline": validation.get("baseline")})
 

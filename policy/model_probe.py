@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -73,6 +74,7 @@ if TYPE_CHECKING:
     from policy.data import Rollouts
     from policy.goals import GoalLimits
     from policy.trajdata import TrajData
+    from sim_backend.env import SimConfig
 
 __all__ = ["ActionResponse", "action_response", "response_figures", "HorizonResponse", "rollout_response",
            "GOAL_AXES", "goal_axis", "replay_by_goal_axis", "GaitResponse", "gait_actions", "gait_response",
@@ -109,15 +111,15 @@ def response_figures(sim: np.ndarray, model: np.ndarray) -> tuple[np.ndarray, np
 
 
 def action_response(model: torch.nn.Module, design: Design, samples: int = 24, steps: int = 10,
-                    seed: int = 1) -> ActionResponse:
-    """Run the probe (module docstring) for one design; the simulator is built here."""
+                    seed: int = 1, sim: SimConfig | None = None) -> ActionResponse:
+    """Run the probe (module docstring) for one design; the simulator (world ``sim``) is built here."""
     from policy.linearize import ModelDynamics
     from sim_backend.env import ModularEnv
 
     f = ModelDynamics(model, design)  # type: ignore[arg-type]
     rng = np.random.default_rng(seed)
     sim_d, mod_d = np.zeros((samples, 3)), np.zeros((samples, 3))
-    with ModularEnv(design) as env:
+    with ModularEnv(design, config=sim) as env:
         for k in range(samples):
             env.reset(seed=seed * 10_000 + k)
             u = rng.uniform(-1.0, 1.0, design.num_joints)
@@ -250,8 +252,9 @@ def gait_actions(design: Design, state: np.ndarray, vmax: np.ndarray, t: float, 
     return gaits.gait_actions(design, state, vmax, t, gaits.GaitParams(speed=direction))
 
 
-def gait_response(model: torch.nn.Module, design: Design, steps: int = 40) -> GaitResponse:
-    """Run the scripted gait both ways from rest in PyBullet, then its actions on the model."""
+def gait_response(model: torch.nn.Module, design: Design, steps: int = 40, world: SimConfig | None = None
+                  ) -> GaitResponse:
+    """Run the scripted gait both ways from rest in PyBullet (world ``world``), then its actions on the model."""
     from policy.linearize import ModelDynamics
     from sim_backend.env import ModularEnv
 
@@ -260,7 +263,7 @@ def gait_response(model: torch.nn.Module, design: Design, steps: int = 40) -> Ga
     f = ModelDynamics(model, design)  # type: ignore[arg-type]
     sim: list[tuple[float, float, float]] = []
     mod: list[tuple[float, float, float]] = []
-    with ModularEnv(design) as env:
+    with ModularEnv(design, config=world) as env:
         for direction in (1.0, -1.0):
             env.reset(seed=0)
             x0 = np.asarray(env.flat_state(), float)
@@ -282,7 +285,7 @@ def gait_response(model: torch.nn.Module, design: Design, steps: int = 40) -> Ga
 
 
 def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (10, 6), replans: int = 4,
-              seed: int = 0, execute: int = 10) -> tuple[float, list[float]]:
+              seed: int = 0, execute: int = 10, sim: SimConfig | None = None) -> tuple[float, list[float]]:
     """The model as a teacher: velocity-matching metric of MPC on the six test goals (mean, per goal).
 
     Each run is ``replans`` solves of horizon 20 (DDP iterations ``iters``: first solve, later
@@ -296,7 +299,7 @@ def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (
     goals = test_goal_velocities(DEFAULT_LIMITS)
     tcfg = TrajOptConfig(horizon=20, execute=execute, replans=replans, iters_first=iters[0], iters_after=iters[1])
     res = run_mpc(design, goals, ddp_planner(model, design, 20, DEFAULT_LIMITS.dt), tcfg,  # type: ignore[arg-type]
-                  seed=seed)
+                  seed=seed, sim=sim)
     scores = [float(velocity_matching(res.data.states[b, :, :12], res.data.goals[b], res.data.dt))
               for b in range(len(goals))]
     return float(np.mean(scores)), scores
@@ -304,6 +307,7 @@ def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (
 
 def main(argv: list[str] | None = None) -> int:
     from policy.checkpoint import load_checkpoint
+    from policy.mbrl_config import SimSection, sim_of_manifest
 
     p = argparse.ArgumentParser(prog="python -m policy.model_probe", description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True, help="dynamics-model checkpoint directory")
@@ -320,8 +324,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --mpc: steps executed per solve (a run is always 40 steps; default 10, the paper's)")
     p.add_argument("--mpc-iters", default="10,6",
                    help="with --mpc: DDP iterations of the first and later solves (default 10,6; the paper: 12,9)")
+    p.add_argument("--contact-stiffness", type=float, default=None, metavar="N_PER_M",
+                   help="simulate soft ground contacts of this stiffness (0: rigid) instead of the world the "
+                        "model was trained in (its manifest's sim)")
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
     args = p.parse_args(argv)
+    if args.contact_stiffness is not None and args.contact_stiffness < 0:
+        p.error(f"--contact-stiffness {args.contact_stiffness!r}: give a stiffness >= 0 [N/m] (0: rigid)")
     try:
         first, later = (int(v) for v in args.mpc_iters.split(","))
     except ValueError:  # not two integers
@@ -337,14 +346,17 @@ def main(argv: list[str] | None = None) -> int:
     if not horizons or min(horizons) < 1:
         p.error(f"--horizons {args.horizons!r}: give positive step counts, e.g. 1,9,40")
     torch.set_num_threads(1)
-    model, _ = load_checkpoint(args.model, kind="model")
+    model, manifest = load_checkpoint(args.model, kind="model")
     model.requires_grad_(False)
+    world = (sim_of_manifest(manifest) if args.contact_stiffness is None
+             else SimSection(contact_stiffness=args.contact_stiffness).world())
+    print(f"simulating {world.describe()}", file=sys.stderr)
     if not args.json:
         print(f"{'design':8s} {'R2 x':>7s} {'R2 y':>7s} {'R2 yaw':>7s} {'gain x':>7s} {'gain y':>7s} {'gain yaw':>8s}"
               + ("  MPC (+x +y +yaw -x -y -yaw)" if args.mpc else ""))
     for name in args.design:
         design = Design.from_name(name)
-        res = action_response(model, design, args.samples, args.steps)
+        res = action_response(model, design, args.samples, args.steps, sim=world)
         row: dict[str, object] = asdict(res)
         by_goal: dict[str, list[HorizonResponse]] = {}
         replay: list[HorizonResponse] = []
@@ -360,13 +372,13 @@ def main(argv: list[str] | None = None) -> int:
             row["replay"] = [asdict(r) for r in replay]
         gait = None
         if args.gait and gaits.has_legs(design):
-            gait = gait_response(model, design)
+            gait = gait_response(model, design, world=world)
         if args.gait:
             row["gait"] = None if gait is None else asdict(gait)
         mpc = ""
         if args.mpc:
             mean, per_goal = mpc_score(model, design, (first, later), 40 // args.mpc_execute,
-                                       execute=args.mpc_execute)
+                                       execute=args.mpc_execute, sim=world)
             row["mpc_metric"], row["mpc_per_goal"] = mean, per_goal
             mpc = f"  {mean:6.3f} (" + " ".join(f"{v:.2f}" for v in per_goal) + ")"
         if args.json:

@@ -18,6 +18,7 @@ the ``sim`` backend.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import tempfile
@@ -27,7 +28,7 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -40,6 +41,9 @@ from modules_hw.design import Design
 from modules_hw.imu_can import DEFAULT_IMU_NODE_ID
 from modules_hw.odrive_emulator import AxisMechanics, EmulatorConfig, OdriveEmulator, Plant
 from robotd.backends.can import CanBackend
+
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
 
 __all__ = [
     "HilConfig", "BulletPlant", "EmulatedRobot", "emulated_can_robot", "sequential_transports", "HilCanBackend",
@@ -71,17 +75,22 @@ class HilConfig:
     """Timing of the emulated drives (feedback periods, watchdog)."""
     seed: int = 0
     """Seed of the physics reset."""
+    world: SimConfig | None = None
+    """The simulated world behind the drives (its contact settings; None: ``SimConfig()``, rigid contacts);
+    stepped at ``physics_dt``, one physics step per emulator step."""
 
 
 class BulletPlant:
     """A :class:`Plant` on ``sim_backend.env.ModularEnv`` stepping one physics step at a time."""
 
     def __init__(self, design: Design, physics_dt: float = 1.0 / 240.0, seed: int = 0,
-                 pose: tuple[float, float, float] | None = None) -> None:
-        """``pose``: (x, y, yaw) to drop the robot at (default the origin)."""
+                 pose: tuple[float, float, float] | None = None, world: SimConfig | None = None) -> None:
+        """``pose``: (x, y, yaw) to drop the robot at (default the origin); ``world``: the contact settings
+        (default ``SimConfig()``'s), stepped at ``physics_dt``."""
         from sim_backend.env import ModularEnv, SimConfig
 
-        self.env = ModularEnv(design, config=SimConfig(physics_dt=physics_dt, substeps=1))
+        config = dataclasses.replace(world or SimConfig(), physics_dt=physics_dt, substeps=1)
+        self.env = ModularEnv(design, config=config)
         self.env.reset(seed=seed, options={"pose": pose} if pose is not None else None)
         self._dt = physics_dt
 
@@ -176,7 +185,7 @@ class EmulatedRobot:
     def _install(self, design: Design, plant: Plant | None, pose: tuple[float, float, float] | None = None) -> None:
         cfg = self.config
         self.design = design
-        self.plant: Plant = BulletPlant(design, cfg.physics_dt, cfg.seed, pose) if plant is None else plant
+        self.plant: Plant = BulletPlant(design, cfg.physics_dt, cfg.seed, pose, cfg.world) if plant is None else plant
         axes = [(n, self._mechanics_of[n]) for m in design.modules for n in self._nodes_of(m.uid)]
         self.emulator = OdriveEmulator(self.bus, self.plant, axes, cfg.imu_node_id, cfg.emulator)
 
@@ -333,7 +342,7 @@ def demo_rig(design: Design, settings: Any) -> Any:
 
     can_log = settings.can_log
     backend = HilCanBackend(announced_design(design, settings.robot), channel=DEMO_CHANNEL, pace_dt=DEMO_CONTROL_DT,
-                            can_log=str(can_log) if can_log is not None else None)
+                            config=HilConfig(world=settings.sim), can_log=str(can_log) if can_log is not None else None)
     return DemoRig(backend, backend.robot.transports)
 
 

@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -44,8 +44,11 @@ from robotd.daemon import Daemon, DaemonSettings
 from robotd.demo_report import SegmentLog, summarise
 from robotd.errors import ConfigError
 from robotd.messages import Goal
-from robotd.policy_source import PolicySource, load_policy_source
+from robotd.policy_source import PolicySource, load_policy_source, training_world
 from robotd.telemetry import Telemetry, TelemetrySettings
+
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
 from robotd.zenoh_config import ZenohSettings, client_config
 
 __all__ = [
@@ -91,6 +94,9 @@ class DemoSettings:
     """How long a gamepad run lasts [s]."""
     can_log: Path | None = None
     """``can`` backend only: write every CAN frame sent and received to this candump log."""
+    sim: SimConfig | None = None
+    """The simulated world of the ``sim`` and ``can`` rigs; None: the world the policy was trained in
+    (``robotd.policy_source.training_world``)."""
 
     def __post_init__(self) -> None:
         if self.can_log is not None and self.backend != "can":
@@ -109,7 +115,7 @@ class DemoRig:
 
 def _sim_rig(design: Design, settings: DemoSettings) -> DemoRig:
     # Lock-step: with --realtime the demo's loop paces the ticks, so the tick time stays the daemon's own.
-    return DemoRig(create_backend("sim", {"realtime": False}))
+    return DemoRig(create_backend("sim", {"realtime": False, "config": settings.sim}))
 
 
 def _fake_rig(design: Design, settings: DemoSettings) -> DemoRig:
@@ -235,6 +241,9 @@ def run_demo(settings: DemoSettings, policy: PolicySource | None = None) -> dict
     if settings.gamepad:
         settings = dataclasses.replace(settings, realtime=True)  # a person on a pad runs on the wall clock
     goals, velocities = _goal_source(settings, policy)
+    world = settings.sim or training_world(policy)
+    settings = dataclasses.replace(settings, sim=world)
+    log.info("simulated world: %s", world.describe())
     rig = create_demo_rig(settings.backend, design, settings)
     telemetry = Telemetry(settings.telemetry) if settings.telemetry.enabled else None
     with tempfile.TemporaryDirectory(prefix="robotd-demo-") as tmp:

@@ -82,6 +82,7 @@ def summarise(
         "design": settings.design,
         "designs": designs,
         "backend": settings.backend,
+        "world": settings.sim.describe() if settings.sim is not None and settings.backend != "fake" else None,
         "goals": "gamepad" if settings.gamepad else "scripted",
         "policy": policy.description,
         "dt": dt,

@@ -13,7 +13,7 @@ import logging
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -22,9 +22,12 @@ from policy.checkpoint import CheckpointError, fresh_policy_checkpoint
 from policy.goals import GoalLimits
 from policy.runtime import PolicyRunner
 
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
+
 __all__ = [
     "CheckpointError", "DesignPolicy", "PolicySource", "RunnerPolicySource", "GnnPolicySource",
-    "load_policy_source", "SHIPPED_POLICY",
+    "load_policy_source", "training_world", "SHIPPED_POLICY",
 ]
 
 log = logging.getLogger(__name__)
@@ -87,6 +90,11 @@ class RunnerPolicySource:
     def trained(self) -> bool:
         return bool(self._runner.manifest.get("trained", True))
 
+    @property
+    def manifest(self) -> dict[str, Any]:
+        """The checkpoint's manifest."""
+        return self._runner.manifest
+
     def for_design(self, design: Design) -> DesignPolicy:
         return self._runner.for_design(design).act
 
@@ -107,6 +115,17 @@ class RunnerPolicySource:
 
 GnnPolicySource = RunnerPolicySource
 """Older name of :class:`RunnerPolicySource`."""
+
+
+def training_world(policy: PolicySource) -> SimConfig:
+    """The simulated world ``policy`` was trained in (its manifest's ``train_config.sim``; rigid contacts for a
+    source without a manifest or a checkpoint that records none). Simulated robots driven by it use this world."""
+    from policy.mbrl_config import TrainConfigError, sim_of_manifest
+
+    try:
+        return sim_of_manifest(getattr(policy, "manifest", None) or {})
+    except TrainConfigError as exc:
+        raise CheckpointError(f"{policy.description}: {exc}") from exc
 
 
 def load_policy_source(path: Path | None) -> PolicySource:

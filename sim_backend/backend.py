@@ -18,6 +18,7 @@ in place. A flipped robot makes ``read`` raise :class:`BackendFault`;
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -38,12 +39,24 @@ class SimBackend(Backend):
     name: ClassVar[str] = "sim"
 
     def __init__(
-        self, *, realtime: bool = False, seed: int = 0, start_noise: bool = False, config: SimConfig | None = None
+        self, *, realtime: bool = False, seed: int = 0, start_noise: bool = False, config: SimConfig | None = None,
+        contact_stiffness: float | None = None, contact_damping: float | None = None,
     ) -> None:
+        """``contact_stiffness`` [N/m] / ``contact_damping`` [N s/m] (robot config ``[backend.options]``): soft
+        ground contacts, replacing those of ``config`` (default ``SimConfig()``: rigid); a stiffness of 0 means
+        rigid. Simulate the world the policy was trained in (its manifest's ``train_config.sim``)."""
         self.realtime = realtime
         self.seed = seed
         self.start_noise = start_noise
-        self.config = config or SimConfig()
+        config = config or SimConfig()
+        try:
+            if contact_stiffness is not None:
+                config = dataclasses.replace(config, contact_stiffness=float(contact_stiffness) or None)
+            if contact_damping is not None:
+                config = dataclasses.replace(config, contact_damping=float(contact_damping))
+        except (SimError, TypeError, ValueError) as exc:
+            raise BackendFault(f"sim backend options: {exc}") from exc
+        self.config = config
         self.last_command: JointCommand | None = None
         self._env: ModularEnv | None = None
         self._vmax, self._effort = np.zeros(0), np.zeros(0)

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 from test_telemetry import read_rrd
 
+from modules_hw.design import Design
+
 ROBOTD = [sys.executable, "-m", "robotd.cli"]
 
 
@@ -24,6 +26,7 @@ def test_demo_json_summary_with_hotplug(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads(out.stdout)
     assert summary["design"] == "llllll" and summary["backend"] == "sim"
+    assert summary["world"] == "rigid contacts", "the shipped policy's training world"
     assert summary["designs"] == ["llllll", "lnllll"], "hot-plug: port 2's leg unplugged mid-run"
     segs = summary["segments"]
     assert [s["name"] for s in segs] == ["+x", "+y", "+yaw", "-x", "-y", "-yaw"]
@@ -56,6 +59,49 @@ def test_demo_table_on_the_fake_backend(tmp_path: Path) -> None:
     assert any(line.startswith("+yaw") for line in lines)
     assert "velocity-matching metric" in out.stdout
     assert not list(tmp_path.glob("*.rrd"))
+
+
+def _soft_policy(path: Path) -> Path:
+    """A fresh policy checkpoint whose manifest says it was trained with soft contacts of 3e4 N/m."""
+    from policy.checkpoint import fresh_policy_checkpoint
+
+    ckpt = fresh_policy_checkpoint(path)
+    manifest = json.loads((ckpt / "manifest.json").read_text())
+    manifest["train_config"] = {"sim": {"contact_stiffness": 30000.0, "contact_damping": 300.0}}
+    (ckpt / "manifest.json").write_text(json.dumps(manifest))
+    return ckpt
+
+
+def test_the_demo_simulates_the_world_its_policy_was_trained_in(tmp_path: Path) -> None:
+    from modules_hw.backend import JointCommand
+    from robotd.demo import DemoSettings, create_demo_rig, run_demo
+    from robotd.telemetry import TelemetrySettings
+    from sim_backend.env import SimConfig
+
+    soft = SimConfig(contact_stiffness=3e4)
+    summary = run_demo(DemoSettings(design="wwwwww", policy=_soft_policy(tmp_path / "policy"), segment_seconds=0.5,
+                                    settle_seconds=0.2, telemetry=TelemetrySettings()))
+    assert summary["world"] == "soft contacts (30000 N/m, 300 N s/m)" and summary["ticks"] > 30
+    # both simulated rigs build that world: the sim backend and the PyBullet behind the emulated ODrives
+    d = Design.from_name("wwwwww")
+    rig = create_demo_rig("sim", d, DemoSettings(sim=soft))
+    try:
+        rig.backend.configure(d)
+        rig.backend.activate()
+        for _ in range(12):
+            rig.backend.write(JointCommand(np.zeros(d.num_joints), np.zeros(d.num_joints)))
+        loads = rig.backend.env.ground_loads()  # type: ignore[attr-defined]
+        assert max(loads.values()) < 2 * min(loads.values())  # soft: shared out evenly (rigid: 1.1 to 52.6 N)
+    finally:
+        rig.backend.close()
+        rig.close()
+    can = create_demo_rig("can", d, DemoSettings(backend="can", sim=soft))
+    try:
+        env = can.backend.robot.plant.env  # type: ignore[attr-defined]
+        assert env.config == SimConfig(physics_dt=1 / 240, substeps=1, contact_stiffness=3e4)
+    finally:
+        can.backend.close()
+        can.close()
 
 
 def test_demo_refuses_an_unknown_backend(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,6 +164,25 @@ def test_eval_command_prints_json_and_writes_reports(tmp_path: Path) -> None:
     soft = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--contact-stiffness",
                            "-5"], capture_output=True, text=True, timeout=60)
     assert soft.returncode == 2 and "--contact-stiffness: contact_stiffness -5.0: give a positive" in soft.stderr
+
+
+def test_eval_runs_in_the_world_the_policy_was_trained_in_unless_told(tmp_path: Path) -> None:
+    from test_demo import _soft_policy
+
+    ckpt = _soft_policy(tmp_path / "policy")
+
+    def run(*extra: str) -> tuple[str, list[float]]:
+        proc = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--designs",
+                               "wwwwww", "--windows", "1", "--workers", "1", "--out", str(tmp_path / "eval"),
+                               "--json", "--quiet", *extra], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stderr, json.loads(proc.stdout)["designs"]["wwwwww"]["per_goal"]
+
+    trained, per_goal = run()
+    assert "evaluating with soft contacts (30000 N/m, 300 N s/m) (the world the policy was trained in)" in trained
+    assert run("--contact-stiffness", "30000")[1] == per_goal
+    rigid, rigid_goal = run("--contact-stiffness", "0")
+    assert "evaluating with rigid contacts" in rigid and rigid_goal != per_goal
 
 
 def test_soft_contacts_give_a_six_wheeler_the_load_that_rigid_ones_leave_to_the_solver() -> None:

@@ -210,6 +210,10 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
         check_resume(stored, {**budget, "iterations": 3, "bc": {**budget["bc"], "lr": 0.1}}, tmp_path)
     with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
         check_resume(stored, {**stored, "iterations": 3, "model": {**stored["model"], "hidden": 8}}, tmp_path)
+    # the simulated world is fixed for the life of a run, extensions included
+    soft = {**stored, "iterations": 3, "sim": {**stored["sim"], "contact_stiffness": 3e4}}
+    with pytest.raises(TrainConfigError, match=r"differs in: sim\.contact_stiffness\)"):
+        check_resume(stored, soft, tmp_path)
     # any resume may change how the work is spread over the cores, and that alone
     cores = {**stored, "threads": stored["threads"] + 1, "trajopt": {**stored["trajopt"], "workers": 3}}
     assert check_resume(stored, cores, tmp_path) == (2, ["threads", "trajopt.workers"])
@@ -224,11 +228,44 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
         run_from_config(config, run)
     assert json.loads((run / "config.json").read_text()) == stored
     # a run started before a setting existed: the missing key counts as its default, not as a difference
-    older = {**stored, "seed": 1, "bc": {k: v for k, v in stored["bc"].items() if k != "lr_final_factor"}}
+    # (a run from before [sim] existed is a rigid-contact run, as a config without [sim] is)
+    older = {**{k: v for k, v in stored.items() if k != "sim"}, "seed": 1,
+             "bc": {k: v for k, v in stored["bc"].items() if k != "lr_final_factor"}}
     (run / "config.json").write_text(json.dumps(older))
     config.write_text(TINY)
     with pytest.raises(TrainConfigError, match=r"differs in: seed\)"):
         run_from_config(config, run)
+
+
+@pytest.mark.slow
+def test_a_soft_contact_run_keeps_its_world_from_the_data_to_the_shipped_checkpoint(tmp_path: Path) -> None:
+    """[sim]: every stage simulates the run's world and the checkpoints record it; a fit refuses other data."""
+    from policy.checkpoint import read_manifest
+    from policy.data import DataError
+    from policy.mbrl_config import sim_of_manifest
+    from policy.mbrl_model import fit_model
+    from sim_backend.env import SimConfig
+
+    config, run = tmp_path / "soft.toml", tmp_path / "run"
+    config.write_text(TINY.replace("iterations = 2", "iterations = 1") + "\n[sim]\ncontact_stiffness = 30000\n")
+    proc = _train(config, run)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out[-3000:]
+    soft = SimConfig(contact_stiffness=3e4)
+    data = load_rollouts(run / "data" / "random" / "wnwwnw.npz")
+    assert SimConfig.from_dict(data.meta["sim"]) == soft
+    assert sim_of_manifest(read_manifest(run / "iter1" / "model", kind="model")) == soft
+    shipped = read_manifest(run / "policy", kind="policy")
+    assert sim_of_manifest(shipped) == soft and shipped["evaluation"]["world"] == soft.describe()
+    # the same run directory with rigid contacts: refused, naming the setting
+    rigid = tmp_path / "rigid.toml"
+    rigid.write_text(TINY)
+    with pytest.raises(TrainConfigError, match=r"differs in: sim\.contact_stiffness\)"):
+        run_from_config(rigid, run)
+    # a rigid-contact model fit on the soft rollouts: refused, naming the file and both worlds
+    with pytest.raises(DataError, match=r"wnwwnw\.npz was recorded with soft contacts \(30000 N/m.*run's \[sim\] is "
+                                        r"rigid contacts"):
+        fit_model(load_config(rigid), run / "data" / "random", [], None, tmp_path / "model", seed=0, progress=False)
 
 
 def test_student_starts_drive_the_previous_iterations_policy(tmp_path: Path) -> None:

@@ -85,6 +85,31 @@ def test_raising_the_count_extends_the_data_to_what_one_collection_gives(tmp_pat
     assert not np.array_equal(load_rollouts(tmp_path / "grown" / "wnwwnw.npz").actions, direct.actions)
 
 
+def test_collection_records_its_world_and_a_file_of_another_world_is_collected_afresh(tmp_path: Path,
+                                                                                    caplog: Any) -> None:
+    from sim_backend.env import SimConfig
+
+    kw: dict[str, Any] = {"workers": 1, "seed": 3, "T": 8, "show_progress": False}
+    path = collect(["wwwwww"], 1, tmp_path, **kw)[0]
+    rigid = load_rollouts(path)
+    assert SimConfig.from_dict(rigid.meta["sim"]) == SimConfig()
+    # a file written before the contact settings existed holds no contact keys: it is still this world's
+    old = {**rigid.meta, "sim": {k: v for k, v in rigid.meta["sim"].items() if not k.startswith("contact_")}}
+    np.savez(path, states=rigid.states, actions=rigid.actions, torques=rigid.torques, valid=rigid.valid,
+             meta=np.array(json.dumps(old)))
+    with caplog.at_level("WARNING", logger="sim_backend.rollouts"):
+        collect(["wwwwww"], 1, tmp_path, **kw)
+    assert "other settings" not in caplog.text and "contact_stiffness" not in load_rollouts(path).meta["sim"]
+    soft = SimConfig(contact_stiffness=3e4)
+    with caplog.at_level("WARNING", logger="sim_backend.rollouts"):
+        collect(["wwwwww"], 1, tmp_path, **kw, sim=soft)
+    assert "other settings (sim)" in caplog.text
+    again = load_rollouts(path)
+    assert SimConfig.from_dict(again.meta["sim"]) == soft
+    np.testing.assert_array_equal(again.actions, rigid.actions)  # the same actions, seeded by index ...
+    assert np.abs(again.states - rigid.states).max() > 1e-3  # ... driving another robot
+
+
 def test_a_rollout_that_flips_is_marked_invalid_from_that_step(tmp_path: Path) -> None:
     # the two-legged, two-wheeled lnwwnl falls over often under random actions
     data = load_rollouts(collect(["lnwwnl"], 3, tmp_path, workers=1, seed=0, T=60, show_progress=False)[0])

@@ -53,6 +53,25 @@ def test_lifecycle_clips_steps_in_lock_step_and_reports_the_body() -> None:
             backend.write(JointCommand(np.full(8, np.nan), np.zeros(8)))
 
 
+def test_backend_options_give_soft_contacts_and_refuse_bad_ones() -> None:
+    d = Design.from_name("wwwwww")
+    backend = create_backend("sim", {"contact_stiffness": 30000, "contact_damping": 250})
+    assert isinstance(backend, SimBackend)
+    assert (backend.config.contact_stiffness, backend.config.contact_damping) == (30000.0, 250.0)
+    assert create_backend("sim", {"contact_stiffness": 0}).config.contact_stiffness is None  # type: ignore[attr-defined]
+    try:
+        backend.configure(d)
+        backend.activate()
+        for _ in range(12):
+            backend.write(JointCommand(np.zeros(d.num_joints), np.zeros(d.num_joints)))
+        loads = backend.env.ground_loads()
+        assert max(loads.values()) < 2 * min(loads.values())
+    finally:
+        backend.close()
+    with pytest.raises(BackendFault, match="contact_stiffness -1.0: give a positive stiffness"):
+        create_backend("sim", {"contact_stiffness": -1})
+
+
 def test_a_new_design_lands_where_the_old_body_stood() -> None:
     car, hybrid = Design.from_name("wnwwnw"), Design.from_name("lwllwl")
     backend = SimBackend()

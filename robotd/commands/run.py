@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import threading
 from pathlib import Path
@@ -32,6 +33,20 @@ def backend_options(name: str, options: dict[str, Any], can_log: Path | None) ->
     return {**options, "can_log": str(can_log)}
 
 
+def _check_world(backend: Any, policy: Any) -> None:
+    """Warn when a simulated backend's contacts are not those the policy was trained with."""
+    from robotd.policy_source import training_world
+
+    world = getattr(backend, "config", None)
+    if backend.name != "sim" or world is None:
+        return
+    trained = training_world(policy)
+    if world.describe() != trained.describe():
+        logging.getLogger("robotd").warning(
+            "the sim backend simulates %s but the policy was trained with %s; set [backend.options] "
+            "contact_stiffness / contact_damping to match", world.describe(), trained.describe())
+
+
 def run(args: argparse.Namespace) -> int:
     import dataclasses
     import logging
@@ -49,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     options = backend_options(config.backend.name, config.backend.options, args.can_log)
     policy = load_policy_source(config.policy)
     backend = create_backend(config.backend.name, options)
+    _check_world(backend, policy)
     telemetry = Telemetry(tele) if tele.enabled else None
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
