@@ -33,7 +33,7 @@ from policy.bc_rerun import parse_iterations
 from policy.checkpoint import make_manifest, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs
 from policy.goals import DEFAULT_LIMITS
-from policy.mbrl_config import MBRLConfig, config_to_dict, load_config
+from policy.mbrl_config import MBRLConfig, TrainConfigError, config_from_dict, config_to_dict, load_config
 from policy.rundir import atomic_write_text
 from policy.torch_setup import configure_torch
 from policy.train_model import build_core
@@ -93,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--designs", default=None, help="override the evaluated designs (e.g. a transfer subset)")
     args = p.parse_args(argv)
     cfg = load_config(args.config)
+    stored = args.run / "config.json"
+    if stored.is_file():  # the baselines clone the run's MPC runs and are evaluated in the run's world
+        ran = config_from_dict(json.loads(stored.read_text()), str(stored)).sim
+        if ran != cfg.sim:
+            raise TrainConfigError(f"{args.config}: [sim] {ran.world().describe()} in {args.run}, but "
+                                   f"{cfg.sim.world().describe()} here; give the run's config")
     configure_torch(cfg.threads)
     summary = {}
     for arch in args.arch or sorted(BASELINES):

@@ -112,6 +112,17 @@ def test_robotd_run_discovers_accepts_goals_and_records(tmp_path: Path, endpoint
     assert any("READY -> ACTIVE" in t for t in texts)
 
 
+def test_robotd_run_warns_when_the_sim_backend_is_not_the_policys_world(tmp_path: Path, endpoint: str) -> None:  # noqa: F811
+    config = write_config(tmp_path / "robot.toml", endpoint, tmp_path / "run.rrd")
+    config.write_text(config.read_text().replace('name = "fake"', 'name = "sim"')
+                      .replace("tau = 0.05", "contact_stiffness = 30000.0"))
+    proc = subprocess.run([*ROBOTD, "run", "--config", str(config), "--max-seconds", "1"],
+                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert ("the sim backend simulates soft contacts (30000 N/m, 300 N s/m) but the policy was trained with rigid "
+            "contacts") in proc.stderr
+
+
 def _wait_status(statuses: queue.Queue[Status], pred: object, timeout: float) -> Status:
     end = time.monotonic() + timeout
     seen = []

@@ -266,6 +266,20 @@ def test_a_soft_contact_run_keeps_its_world_from_the_data_to_the_shipped_checkpo
     with pytest.raises(DataError, match=r"wnwwnw\.npz was recorded with soft contacts \(30000 N/m.*run's \[sim\] is "
                                         r"rigid contacts"):
         fit_model(load_config(rigid), run / "data" / "random", [], None, tmp_path / "model", seed=0, progress=False)
+    # the MLP baselines clone the run's MPC runs and are evaluated in its world: a rigid config is refused
+    from policy import baselines
+
+    with pytest.raises(TrainConfigError, match=r"\[sim\] soft contacts \(30000 N/m, 300 N s/m\) in .*rigid contacts here"):
+        baselines.main(["--config", str(rigid), "--run", str(run), "--iteration", "1"])
+    cfg = load_config(config)
+    ckpt = baselines.train_baseline(cfg, run, "hc-mlp", 1, progress=False)
+    manifest = read_manifest(ckpt, kind="policy")
+    assert (manifest["arch"], manifest["iteration"], manifest["cloned_iterations"]) == ("hc-mlp", 1, [1])
+    assert sim_of_manifest(manifest) == soft and manifest["bc"]["steps"] == cfg.bc.steps
+    runner = PolicyRunner.from_checkpoint(ckpt, Design.from_name("lnllnl"))
+    assert runner.manifest["designs"] == list(cfg.designs)
+    means = baselines.evaluate_baseline(cfg, ckpt, "hc-mlp", "wnwwnw", progress=False)["means"]
+    assert np.isfinite(means["all"]) and (ckpt.parent / "hc-mlp-eval" / "eval.csv").is_file()
 
 
 def test_student_starts_drive_the_previous_iterations_policy(tmp_path: Path) -> None:
