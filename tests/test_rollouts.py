@@ -157,6 +157,14 @@ def test_cli_collect_writes_and_summarises(tmp_path: Path) -> None:
                           timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert load_rollouts(sines / "wnwwnw.npz").meta["actions"] == "periodic"
+    soft = tmp_path / "soft"
+    proc = subprocess.run([*cmd[:-1], str(soft), "--contact-stiffness", "30000"], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert load_rollouts(soft / "wnwwnw.npz").meta["sim"]["contact_stiffness"] == 30000.0
+    bad = subprocess.run([*cmd[:-1], str(soft), "--contact-stiffness", "-1"], capture_output=True, text=True,
+                         timeout=60, check=False)
+    assert bad.returncode == 2 and "--contact-stiffness: contact_stiffness -1.0" in bad.stderr
     walks = tmp_path / "walks"
     gait = [*cmd[:-1], str(walks), "--actions", "gait"]
     gait[gait.index("--designs") + 1] = "wnwwnw,lnllnl"

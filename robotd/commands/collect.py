@@ -24,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "frequency per rollout, or random scripted gaits on the legs (designs with legs only; "
                         "see sim_backend/rollouts.py)")
     p.add_argument("--no-start-noise", action="store_true", help="start every rollout from the nominal pose")
+    p.add_argument("--contact-stiffness", type=float, default=0.0, metavar="N_PER_M",
+                   help="soft ground contacts of this stiffness (a training config's [sim] contact_stiffness; "
+                        "default 0: PyBullet's rigid ones); recorded in each file's meta.sim")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output directory")
 
@@ -45,6 +48,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--knot-every {args.knot_every!r}: expected step counts like 10 or 10,10,3") from None
     if min(knots) < 1:
         raise ConfigError(f"--knot-every {args.knot_every!r}: spacings must be at least 1 step")
+    from sim_backend.env import SimConfig, SimError
+
+    try:
+        sim = SimConfig(contact_stiffness=args.contact_stiffness or None)
+    except SimError as exc:
+        raise ConfigError(f"--contact-stiffness: {exc}") from exc
     if args.actions == "gait":
         from modules_hw.design import Design
         from sim_backend.gaits import has_legs
@@ -59,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     files = collect(
         names, args.rollouts_per_joint, args.out, workers=args.workers, seed=args.seed, T=args.steps,
         show_progress=not args.quiet, start_noise=not args.no_start_noise,
-        knot_every=knots, actions=args.actions,
+        knot_every=knots, actions=args.actions, sim=sim,
     )
     elapsed = time.monotonic() - start
     total = 0
