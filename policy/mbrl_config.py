@@ -79,7 +79,7 @@ class SimSection:
         """The simulator settings of this world."""
         from sim_backend.env import SimConfig
 
-        return SimConfig(contact_stiffness=self.contact_stiffness or None, contact_damping=self.contact_damping)
+        return SimConfig().with_contacts(self.contact_stiffness, self.contact_damping)
 
 
 def sim_of_manifest(manifest: dict[str, Any]) -> SimConfig:

@@ -307,7 +307,7 @@ def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (
 
 def main(argv: list[str] | None = None) -> int:
     from policy.checkpoint import load_checkpoint
-    from policy.mbrl_config import SimSection, sim_of_manifest
+    from policy.mbrl_config import sim_of_manifest
 
     p = argparse.ArgumentParser(prog="python -m policy.model_probe", description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True, help="dynamics-model checkpoint directory")
@@ -348,8 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     model, manifest = load_checkpoint(args.model, kind="model")
     model.requires_grad_(False)
-    world = (sim_of_manifest(manifest) if args.contact_stiffness is None
-             else SimSection(contact_stiffness=args.contact_stiffness).world())
+    world = sim_of_manifest(manifest).with_contacts(args.contact_stiffness)
     print(f"simulating {world.describe()}", file=sys.stderr)
     if not args.json:
         print(f"{'design':8s} {'R2 x':>7s} {'R2 y':>7s} {'R2 yaw':>7s} {'gain x':>7s} {'gain y':>7s} {'gain yaw':>8s}"

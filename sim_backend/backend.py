@@ -18,7 +18,6 @@ in place. A flipped robot makes ``read`` raise :class:`BackendFault`;
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -48,15 +47,10 @@ class SimBackend(Backend):
         self.realtime = realtime
         self.seed = seed
         self.start_noise = start_noise
-        config = config or SimConfig()
         try:
-            if contact_stiffness is not None:
-                config = dataclasses.replace(config, contact_stiffness=float(contact_stiffness) or None)
-            if contact_damping is not None:
-                config = dataclasses.replace(config, contact_damping=float(contact_damping))
+            self.config = (config or SimConfig()).with_contacts(contact_stiffness, contact_damping)
         except (SimError, TypeError, ValueError) as exc:
             raise BackendFault(f"sim backend options: {exc}") from exc
-        self.config = config
         self.last_command: JointCommand | None = None
         self._env: ModularEnv | None = None
         self._vmax, self._effort = np.zeros(0), np.zeros(0)

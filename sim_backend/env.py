@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from types import TracebackType
 from typing import Any
 
@@ -98,10 +98,15 @@ class SimConfig:
         if not self.contact_damping >= 0:
             raise SimError(f"contact_damping {self.contact_damping!r}: give a damping >= 0 [N s/m]")
 
-    @property
-    def soft_contacts(self) -> bool:
-        """Whether the ground contacts are soft (``contact_stiffness`` set)."""
-        return self.contact_stiffness is not None
+    def with_contacts(self, stiffness: float | None = None, damping: float | None = None) -> SimConfig:
+        """A copy with other ground contacts: ``stiffness`` [N/m] (0: PyBullet's rigid ones, the convention of
+        configs and command lines) and ``damping`` [N s/m]; None keeps this config's. Bad values raise SimError."""
+        out = self
+        if stiffness is not None:
+            out = replace(out, contact_stiffness=float(stiffness) or None)
+        if damping is not None:
+            out = replace(out, contact_damping=float(damping))
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "sim settings") -> SimConfig:

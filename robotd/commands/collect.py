@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from sim_backend.env import SimConfig, SimError
 
     try:
-        sim = SimConfig(contact_stiffness=args.contact_stiffness or None)
+        sim = SimConfig().with_contacts(args.contact_stiffness)
     except SimError as exc:
         raise ConfigError(f"--contact-stiffness: {exc}") from exc
     if args.actions == "gait":

@@ -94,7 +94,7 @@ def _world(manifest: dict[str, Any], stiffness: float | None) -> SimConfig:
         except TrainConfigError as exc:
             raise ConfigError(f"--policy: {exc}") from exc
     try:
-        return SimConfig(contact_stiffness=stiffness or None)
+        return SimConfig().with_contacts(stiffness)
     except SimError as exc:
         raise ConfigError(f"--contact-stiffness: {exc}") from exc
 
