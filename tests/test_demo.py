@@ -26,7 +26,10 @@ def test_demo_json_summary_with_hotplug(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stderr[-3000:]
     summary = json.loads(out.stdout)
     assert summary["design"] == "llllll" and summary["backend"] == "sim"
-    assert summary["world"] == "rigid contacts", "the shipped policy's training world"
+    from policy.mbrl_config import sim_of_manifest
+
+    shipped = json.loads((Path(__file__).resolve().parents[1] / "robotd/assets/policy/manifest.json").read_text())
+    assert summary["world"] == sim_of_manifest(shipped).describe(), "the shipped policy's training world"
     assert summary["designs"] == ["llllll", "lnllll"], "hot-plug: port 2's leg unplugged mid-run"
     segs = summary["segments"]
     assert [s["name"] for s in segs] == ["+x", "+y", "+yaw", "-x", "-y", "-yaw"]
