@@ -27,8 +27,9 @@ def test_demo_json_summary_with_hotplug(tmp_path: Path) -> None:
     summary = json.loads(out.stdout)
     assert summary["design"] == "llllll" and summary["backend"] == "sim"
     from policy.mbrl_config import sim_of_manifest
+    from robotd.policy_source import SHIPPED_POLICY
 
-    shipped = json.loads((Path(__file__).resolve().parents[1] / "robotd/assets/policy/manifest.json").read_text())
+    shipped = json.loads((SHIPPED_POLICY / "manifest.json").read_text())
     assert summary["world"] == sim_of_manifest(shipped).describe(), "the shipped policy's training world"
     assert summary["designs"] == ["llllll", "lnllll"], "hot-plug: port 2's leg unplugged mid-run"
     segs = summary["segments"]
