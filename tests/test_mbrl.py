@@ -459,8 +459,10 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
         long9, iterations=10, model=replace(long9.model, mirror=True),
         trajopt=replace(long9.trajopt, runs_per_design=144))
     # the same recipe from nothing in a world with soft contacts; every other config keeps rigid ones
-    assert load_config(root / "cpu_soft.toml") == replace(gait_long48, sim=SimSection(contact_stiffness=30000.0))
-    soft = [p.name for p in root.glob("*.toml") if p.name not in ("robot.example.toml", "cpu_soft.toml")
+    soft_config = load_config(root / "cpu_soft.toml")
+    assert soft_config == replace(gait_long48, sim=SimSection(contact_stiffness=30000.0))
+    assert load_config(root / "cpu_soft6.toml") == replace(soft_config, iterations=6)
+    soft = [p.name for p in root.glob("*.toml") if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml")
              and load_config(p).sim != SimSection()]
     assert not soft, soft
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
