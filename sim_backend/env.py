@@ -87,8 +87,9 @@ class SimConfig:
     """Soft contacts: stiffness [N/m] of every contact link's (chassis, feet, wheels) contact with the ground.
     None: PyBullet's rigid contacts, with which the load on a design standing on four or more points is
     indeterminate and the solver shares it out unevenly and asymmetrically (wwwwww at rest: 52.6 N on the
-    rear-left wheel, 2.2 N on the rear-right one; ``bench/mirror_symmetry.py``). Not the paper's, nor the
-    shipped policy's; ``configs/cpu_soft.toml`` trains with it (a config's ``[sim]`` table)."""
+    rear-left wheel, 2.2 N on the rear-right one; ``bench/mirror_symmetry.py``). Not the paper's;
+    ``configs/cpu_soft.toml`` trains with 30000 N/m (a config's ``[sim]`` table), and so was the shipped
+    policy trained."""
     contact_damping: float = 300.0
     """Damping [N s/m] of the soft contacts (only with ``contact_stiffness``)."""
 

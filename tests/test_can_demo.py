@@ -21,6 +21,10 @@ gave at most 0.032 m/s, 0.092 rad/s and 0.011 in the metric on the idle machine,
 two training workers and two evaluation workers) did the CAN run lag its wall-clock pace enough to
 miss the metric (0.260 against 0.419): the failure messages carry the CAN run's timing to tell that
 case from a broken CAN path.
+
+With the policy shipped after it (runs/soft, iterations 2 to 6; soft ground contacts in both demos)
+`python bench/can_vs_sim.py 3 2` on the idle machine gave at most 0.033 m/s, 0.061 rad/s and 0.012 in
+the metric (sim metric 0.412), inside the tolerances with more margin than before.
 """
 
 from __future__ import annotations

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import queue
 import subprocess
 import sys
@@ -113,14 +114,21 @@ def test_robotd_run_discovers_accepts_goals_and_records(tmp_path: Path, endpoint
 
 
 def test_robotd_run_warns_when_the_sim_backend_is_not_the_policys_world(tmp_path: Path, endpoint: str) -> None:  # noqa: F811
+    """The backend gets the other world than the shipped policy's: soft contacts for a rigid-trained one, else rigid."""
+    from policy.mbrl_config import sim_of_manifest
+    from robotd.policy_source import SHIPPED_POLICY
+    from sim_backend.env import SimConfig
+
+    trained = sim_of_manifest(json.loads((SHIPPED_POLICY / "manifest.json").read_text()))
+    other = SimConfig(contact_stiffness=30000.0) if trained.contact_stiffness is None else SimConfig()
+    option = "" if other.contact_stiffness is None else f"contact_stiffness = {other.contact_stiffness}"
     config = write_config(tmp_path / "robot.toml", endpoint, tmp_path / "run.rrd")
-    config.write_text(config.read_text().replace('name = "fake"', 'name = "sim"')
-                      .replace("tau = 0.05", "contact_stiffness = 30000.0"))
+    config.write_text(config.read_text().replace('name = "fake"', 'name = "sim"').replace("tau = 0.05", option))
     proc = subprocess.run([*ROBOTD, "run", "--config", str(config), "--max-seconds", "1"],
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert ("the sim backend simulates soft contacts (30000 N/m, 300 N s/m) but the policy was trained with rigid "
-            "contacts") in proc.stderr
+    assert (f"the sim backend simulates {other.describe()} but the policy was trained with "
+            f"{trained.describe()}") in proc.stderr
 
 
 def _wait_status(statuses: queue.Queue[Status], pred: object, timeout: float) -> Status:
