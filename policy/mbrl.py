@@ -200,16 +200,24 @@ class Loop:
     def bc(self, i: int) -> dict[str, Any]:
         from policy.bc import bc_pairs, train_bc
 
-        data = [bc_pairs(load_trajdata(self.traj_path(i, n)), self.cfg.bc) for n in self.names]
+        its = self.cloned_iterations(i)
+        data = [bc_pairs(TrajData.concat([load_trajdata(self.traj_path(k, n)) for k in its]), self.cfg.bc)
+                for n in self.names]
         torch.manual_seed(self.cfg.seed + i)
         net: ModularGNN = (
             load_checkpoint(self.policy_path(i - 1), kind="policy")[0].train()  # type: ignore[assignment]
             if i > 1 else build_policy(DEFAULT_CATALOG, self.cfg.bc.gnn())
         )
         result = train_bc(net, data, self.cfg.bc, seed=self.cfg.seed + i, progress=self.progress)
-        save_checkpoint(self.policy_path(i), net, self.policy_manifest(i))
+        save_checkpoint(self.policy_path(i), net, self.policy_manifest(i, cloned_iterations=its))
         return {"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,
-                "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs, "bc_steps": result.steps}
+                "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs, "bc_steps": result.steps,
+                "bc_first_iteration": its[0]}
+
+    def cloned_iterations(self, i: int) -> list[int]:
+        """Whose MPC runs iteration ``i``'s cloning uses: the last ``bc.data_iterations`` up to ``i``."""
+        n = self.cfg.bc.data_iterations
+        return list(range(1 if n == 0 else max(1, i - n + 1), i + 1))
 
     def policy_manifest(self, i: int, **extra: Any) -> dict[str, Any]:
         """The manifest of iteration ``i``'s cloned policy (``extra``: more fields, e.g. a note)."""
@@ -368,11 +376,11 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "model.new_data_fraction", "model.mirror", "collect.periodic_per_joint",
                      "collect.gait_per_joint",
                      "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after", "bc.steps",
-                     "bc.max_seconds", "bc.mirror")
+                     "bc.max_seconds", "bc.mirror", "bc.data_iterations")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
-next model stage; the number of MPC runs per design and their DDP iterations; the cloning budget and whether it
-clones mirror pairs). The sizes of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
+next model stage; the number of MPC runs per design and their DDP iterations; the cloning budget, whether it
+clones mirror pairs and how many iterations' runs it clones). The sizes of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")
 """Settings any resume may change: how the work is spread over the cores. Rollouts, MPC runs and evaluations

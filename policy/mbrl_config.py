@@ -220,7 +220,7 @@ class TrajOptConfig:
 
 @dataclass(frozen=True)
 class BCConfig:
-    """Behaviour cloning of the GNN policy on the latest TrajOpt data."""
+    """Behaviour cloning of the GNN policy on the latest TrajOpt data (or several iterations')."""
 
     hidden: int = 250
     """Hidden layer width of the policy's MLPs."""
@@ -253,6 +253,10 @@ class BCConfig:
     """Cosine-anneal the learning rate to lr x this over the budget (1: constant, the paper's).
     The budget is ``steps`` or ``max_seconds``, whichever runs out first, so a capped stage
     still ends annealed."""
+    data_iterations: int = 1
+    """Clone on the MPC runs of this many iterations, the latest and those before it (1: the latest
+    only, the paper's; 0: every iteration so far). With a few hundred runs per iteration the student
+    overfits one iteration's; the shipped policy was cloned on five (docs/policy_report.md)."""
     mirror: bool = False
     """Also clone the left/right mirror image of every training pair (``policy.mirror``; a symmetric
     design's mirror pairs join its own, others' join their mirror design's). The paper: off. Held-out
@@ -269,6 +273,8 @@ class BCConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.nll_beta <= 1.0:
             raise TrainConfigError(f"bc.nll_beta must lie in [0, 1], got {self.nll_beta!r}")
+        if self.data_iterations < 0:
+            raise TrainConfigError(f"bc.data_iterations must be 0 (all) or more, got {self.data_iterations!r}")
 
     def gnn(self) -> GNNConfig:
         """The GNN sizes of the policy."""

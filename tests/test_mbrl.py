@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 
 from modules_hw.design import Design
+from policy.bc import bc_pairs
 from policy.mbrl import run_from_config
-from policy.mbrl_config import SimSection, TrainConfigError, config_to_dict, load_config
+from policy.mbrl_config import BCConfig, SimSection, TrainConfigError, config_to_dict, load_config
 from policy.runtime import PolicyRunner
+from policy.trajdata import TrajData, load_trajdata
 from sim_backend.rollouts import load_rollouts
 
 TINY = """
@@ -103,11 +105,12 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert first_final["summary"]["best_iteration"] == 1 and not (run / "stages" / "model_2.json").exists()
 
     # the finished run goes on for a second iteration when its config asks for one more, here with
-    # the beta-NLL loss for the refit, and periodic and gait rollouts beside the splines (settings an extension
-    # may change), written as a config on top of the first one (base = ...)
+    # the beta-NLL loss for the refit, periodic and gait rollouts beside the splines, and a cloning on both
+    # iterations' MPC runs (settings an extension may change), written as a config on top of the first one
+    # (base = ...)
     more = tmp_path / "more.toml"
     more.write_text('base = "tiny.toml"\niterations = 2\n\n[collect]\nperiodic_per_joint = 1\ngait_per_joint = 1\n'
-                    "\n[model]\nnll_beta = 1.0\n")
+                    "\n[model]\nnll_beta = 1.0\n\n[bc]\ndata_iterations = 2\n")
     assert not (run / "data" / "periodic").exists() and not (run / "data" / "gait").exists()
     third = _train(more, run)
     out, _ = third.communicate(timeout=240)
@@ -118,13 +121,14 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert load_config(run / "config.toml") == load_config(more)
     log = (run / "train.log").read_text()
     assert "extending the run from 1 to 2 iterations" in log
-    assert ("from iteration 2 on: collect.gait_per_joint 0 -> 1, collect.periodic_per_joint 0 -> 1, "
-            "model.nll_beta 0.0 -> 1.0") in log
+    assert ("from iteration 2 on: bc.data_iterations 1 -> 2, collect.gait_per_joint 0 -> 1, "
+            "collect.periodic_per_joint 0 -> 1, model.nll_beta 0.0 -> 1.0") in log
     assert "from iteration 2 on: threads 2 -> 1" in log  # back to the config's own
     changes = json.loads((run / "config_changes.json").read_text())
     assert changes[0] == {"from_iteration": 1, "changes": {"threads": [1, 2]}}
     assert changes[-1] == {"from_iteration": 2, "changes": {"threads": [2, 1]}}
-    assert changes[1:-1] == [{"from_iteration": 2, "changes": {"collect.gait_per_joint": [0, 1],
+    assert changes[1:-1] == [{"from_iteration": 2, "changes": {"bc.data_iterations": [1, 2],
+                                                         "collect.gait_per_joint": [0, 1],
                                                          "collect.periodic_per_joint": [0, 1],
                                                          "model.nll_beta": [0.0, 1.0]}}]
     periodic = {n: load_rollouts(run / "data" / "periodic" / f"{n}.npz") for n in ("wnwwnw", "lnllnl")}
@@ -139,6 +143,17 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert model_2["model_train_episodes"] == model_1["model_train_episodes"] + 3 * 2 + 20 + 12
     trained = lambda i: json.loads((run / f"iter{i}" / "model" / "manifest.json").read_text())["train"]  # noqa: E731
     assert trained(1)["nll_beta"] == 0.0 and trained(2)["nll_beta"] == 1.0
+    # the second cloning took the MPC runs of both iterations, the first its own
+    bc_1, bc_2 = (json.loads((run / "stages" / f"bc_{i}.json").read_text())["summary"] for i in (1, 2))
+    def trained_pairs(its: tuple[int, ...]) -> int:  # all valid pairs less the 10% held out per design
+        sizes = [len(bc_pairs(TrajData.concat([load_trajdata(run / f"iter{i}" / "trajopt" / f"{n}.npz")
+                                               for i in its]), BCConfig())) for n in ("wnwwnw", "lnllnl")]
+        return sum(k - int(k * 0.1) for k in sizes)
+
+    assert (bc_1["pairs"], bc_2["pairs"]) == (trained_pairs((1,)), trained_pairs((1, 2)))
+    assert bc_2["pairs"] > 1.5 * bc_1["pairs"] and bc_2["bc_first_iteration"] == 1
+    cloned = lambda i: json.loads((run / f"iter{i}" / "policy" / "manifest.json").read_text())  # noqa: E731
+    assert cloned(1)["cloned_iterations"] == [1] and cloned(2)["cloned_iterations"] == [1, 2]
     for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "bc_2", "eval_2", "final"):
         assert (run / "stages" / f"{stage}.json").exists(), stage
     assert json.loads((run / "stages" / "final.json").read_text())["finished"] > first_final["finished"]
@@ -334,6 +349,9 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text("[model]\nnll_beta = 1.5\n")
     with pytest.raises(TrainConfigError, match=r"model\.nll_beta must lie in \[0, 1\], got 1\.5"):
         load_config(bad)
+    bad.write_text("[bc]\ndata_iterations = -2\n")
+    with pytest.raises(TrainConfigError, match=r"bc\.data_iterations must be 0 \(all\) or more, got -2"):
+        load_config(bad)
     bad.write_text("[trajopt]\nstart_states = 'policy'\n")
     with pytest.raises(TrainConfigError, match=r"trajopt\.start_states must be one of mpc, student, got 'policy'"):
         load_config(bad)
@@ -462,8 +480,11 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     soft_config = load_config(root / "cpu_soft.toml")
     assert soft_config == replace(gait_long48, sim=SimSection(contact_stiffness=30000.0))
     assert load_config(root / "cpu_soft6.toml") == replace(soft_config, iterations=6)
-    soft = [p.name for p in root.glob("*.toml") if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml")
-             and load_config(p).sim != SimSection()]
+    assert load_config(root / "cpu_soft8.toml") == replace(
+        soft_config, iterations=8, bc=replace(soft_config.bc, data_iterations=6, steps=10000, max_seconds=0.0))
+    soft = [p.name for p in root.glob("*.toml")
+            if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml", "cpu_soft8.toml")
+            and load_config(p).sim != SimSection()]
     assert not soft, soft
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
     from policy.mbrl import resolved_config_text
