@@ -8,6 +8,8 @@ Trains the run's policy network (``[bc]`` of the run's config, with
 trajectories of ``--iteration``, exactly as the run's ``bc`` stage does,
 fresh or from the weights of ``--init`` (a policy checkpoint of the same
 sizes, as later MBRL iterations warm-start from the previous one).
+``--hidden``, ``--internal``, ``--message`` and ``--lstm-hidden`` clone a
+policy of other widths (fresh; the manifest records them).
 ``--iteration 1,2,3`` clones the runs of those iterations together (the
 paper clones only the latest; with a few hundred runs per iteration the
 students overfit it). Writes the checkpoint to ``--out`` and prints its
@@ -51,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="beta-NLL exponent of the cloning loss in [0, 1] (default: the run's [bc] setting)")
     ap.add_argument("--mirror", action="store_true",
                     help="also clone every training pair's left/right mirror image (bc.mirror)")
+    for width in ("hidden", "internal", "message", "lstm_hidden"):
+        ap.add_argument(f"--{width.replace('_', '-')}", type=int, default=None,
+                        help=f"the policy's {width.replace('_', ' ')} width (default: the run's [bc] setting)")
     ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
     ap.add_argument("--quiet", action="store_true")
@@ -65,6 +70,10 @@ def main(argv: list[str] | None = None) -> int:
         bc = replace(bc, nll_beta=args.nll_beta)
     if args.mirror:
         bc = replace(bc, mirror=True)
+    widths = {k: getattr(args, k) for k in ("hidden", "internal", "message", "lstm_hidden")}
+    if any(v is not None and v < 1 for v in widths.values()):
+        ap.error(f"widths must be at least 1, got {widths}")
+    bc = replace(bc, **{k: v for k, v in widths.items() if v is not None})
     cfg = replace(cfg, bc=bc)
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
