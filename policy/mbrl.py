@@ -375,11 +375,13 @@ def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None
 EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_seconds", "model.refit_lr_factor",
                      "model.new_data_fraction", "model.mirror", "collect.periodic_per_joint",
                      "collect.gait_per_joint",
-                     "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after", "bc.steps",
+                     "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after",
+                     "trajopt.start_states", "bc.steps",
                      "bc.max_seconds", "bc.mirror", "bc.data_iterations")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
-next model stage; the number of MPC runs per design and their DDP iterations; the cloning budget, whether it
+next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
+start; the cloning budget, whether it
 clones mirror pairs and how many iterations' runs it clones). The sizes of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")

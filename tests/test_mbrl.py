@@ -232,6 +232,10 @@ def test_a_resume_may_add_iterations_and_nothing_else(tmp_path: Path) -> None:
         2, ["bc.max_seconds", "bc.steps", "trajopt.runs_per_design"])
     ddp = {**stored, "iterations": 3, "trajopt": {**stored["trajopt"], "iters_first": 24, "iters_after": 16}}
     assert check_resume(stored, ddp, tmp_path) == (2, ["trajopt.iters_after", "trajopt.iters_first"])
+    student = {**stored, "iterations": 3, "trajopt": {**stored["trajopt"], "start_states": "student"}}
+    assert check_resume(stored, student, tmp_path) == (2, ["trajopt.start_states"])
+    with pytest.raises(TrainConfigError, match=r"differs in: trajopt\.start_states\)"):
+        check_resume(stored, {**student, "iterations": 2}, tmp_path)  # not an extension
     with pytest.raises(TrainConfigError, match=r"differs in: bc\.lr\)"):
         check_resume(stored, {**budget, "iterations": 3, "bc": {**budget["bc"], "lr": 0.1}}, tmp_path)
     with pytest.raises(TrainConfigError, match=r"differs in: model\.hidden\).*only model\.nll_beta"):
@@ -493,8 +497,12 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     assert load_config(root / "cpu_soft6.toml") == replace(soft_config, iterations=6)
     assert load_config(root / "cpu_soft8.toml") == replace(
         soft_config, iterations=8, bc=replace(soft_config.bc, data_iterations=6, steps=10000, max_seconds=0.0))
+    soft8 = load_config(root / "cpu_soft8.toml")
+    assert load_config(root / "cpu_soft9s.toml") == replace(
+        soft8, iterations=9, trajopt=replace(soft8.trajopt, start_states="student"))
     soft = [p.name for p in root.glob("*.toml")
-            if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml", "cpu_soft8.toml")
+            if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml", "cpu_soft8.toml",
+                              "cpu_soft9s.toml")
             and load_config(p).sim != SimSection()]
     assert not soft, soft
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
