@@ -23,7 +23,7 @@ from policy.evaluate import DesignResult
 from policy.goals import TEST_GOAL_NAMES
 from policy.rundir import atomic_path, atomic_write_text
 
-__all__ = ["set_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare_table", "box_plot", "write_all",
+__all__ = ["set_means", "window_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare_table", "box_plot", "write_all",
            "main"]
 
 REFERENCE = {"train": "0.66-0.71", "transfer": "0.59-0.61", "llllll": "0.73", "wnwwnw": "0.80"}
@@ -48,14 +48,29 @@ def set_means(results: Sequence[DesignResult]) -> dict[str, float]:
     return out
 
 
+def window_means(results: Sequence[DesignResult]) -> dict[str, list[float]]:
+    """Mean V per 10-step window over the training designs, the transfer designs and all (sets whose
+    results all carry windows; ``{}`` for results read back from an ``eval.csv``)."""
+    if not results or not all(r.per_window for r in results):
+        return {}
+    sets = {**{k: rs for k, rs in _split(results).items() if rs}, "all": list(results)}
+    return {k: [float(v) for v in np.mean([r.per_window for r in rs], axis=0)] for k, rs in sets.items()}
+
+
 def to_json(results: Sequence[DesignResult]) -> dict[str, Any]:
-    """Per-design values and set means."""
-    return {
+    """Per-design values and set means (and per window, where the results have them)."""
+    def design(r: DesignResult) -> dict[str, Any]:
+        out: dict[str, Any] = {"mean": r.mean, "per_goal": list(r.per_goal), "flipped": r.flipped}
+        return {**out, "per_window": list(r.per_window)} if r.per_window else out
+
+    out = {
         "goals": list(TEST_GOAL_NAMES),
-        "designs": {r.design: {"mean": r.mean, "per_goal": list(r.per_goal), "flipped": r.flipped} for r in results},
+        "designs": {r.design: design(r) for r in results},
         "means": set_means(results),
         "min_transfer": min((r.mean for r in _split(results)["transfer"]), default=None),
     }
+    by_window = window_means(results)
+    return {**out, "means_by_window": by_window} if by_window else out
 
 
 def to_csv(results: Sequence[DesignResult]) -> str:
@@ -97,6 +112,12 @@ def to_markdown(results: Sequence[DesignResult], max_rows: int = 200) -> str:
     for name, rs in _split(results).items():
         if rs:
             lines.append(f"| {name} | {len(rs)} | {means[name]:.3f} | {REFERENCE[name]} |")
+    by_window = window_means(results)
+    if by_window:  # steps 0-10, 10-20, ... of every test run
+        n = len(next(iter(by_window.values())))
+        lines += ["", "| set | " + " | ".join(f"window {k + 1}" for k in range(n)) + " |",
+                  "| --- | " + " | ".join("---:" for _ in range(n)) + " |"]
+        lines += [f"| {name} | " + " | ".join(f"{v:.3f}" for v in vs) + " |" for name, vs in by_window.items()]
     lines += ["", "| design | set | mean | " + " | ".join(TEST_GOAL_NAMES) + " | flipped |",
               "| --- | --- | ---: | " + " | ".join("---:" for _ in TEST_GOAL_NAMES) + " | ---: |"]
     train = set(training_designs())

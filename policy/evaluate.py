@@ -39,6 +39,7 @@ __all__ = [
     "weighted_norm",
     "window_displacements",
     "window_scores",
+    "window_matching",
     "velocity_matching",
 ]
 
@@ -87,12 +88,19 @@ def window_scores(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
     return (baseline - weighted_norm(achieved - desired)) / baseline
 
 
+def window_matching(
+    base_states: np.ndarray, goal_velocity: np.ndarray, dt: float, window: int = WINDOW
+) -> np.ndarray:
+    """V per window ``[W]`` of one run: body states ``[N, >=6]`` under a constant goal velocity ``[3]``."""
+    desired = np.asarray(goal_velocity, dtype=float) * window * dt
+    return window_scores(window_displacements(base_states, window), desired)
+
+
 def velocity_matching(
     base_states: np.ndarray, goal_velocity: np.ndarray, dt: float, window: int = WINDOW
 ) -> float:
     """Mean V of one run: body states ``[N, >=6]`` under a constant goal velocity ``[3]``."""
-    desired = np.asarray(goal_velocity, dtype=float) * window * dt
-    return float(np.mean(window_scores(window_displacements(base_states, window), desired)))
+    return float(np.mean(window_matching(base_states, goal_velocity, dt, window)))
 
 
 # -- the evaluation runner ------------------------------------------------------------
@@ -120,6 +128,9 @@ class DesignResult:
     """V per test goal, in ``TEST_GOAL_NAMES`` order."""
     flipped: int
     """Number of test runs in which the robot flipped."""
+    per_window: tuple[float, ...] = ()
+    """V per 10-step window in time order, mean over the test goals: whether the metric holds up
+    over a run (empty for results read back from an ``eval.csv``)."""
 
     @property
     def mean(self) -> float:
@@ -159,6 +170,7 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
     from sim_backend.env import ModularEnv
 
     scores: list[float] = []
+    windows: list[np.ndarray] = []
     flips = 0
     goals = test_goal_velocities(settings.limits)
     with ModularEnv(design, start_noise=settings.start_noise, config=settings.sim) as env:
@@ -175,8 +187,9 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
                 base.append(env.base_state())
                 flipped = flipped or result.terminated
             flips += int(flipped)
-            scores.append(velocity_matching(np.array(base), goal, env.dt))
-    return DesignResult(design.label(), tuple(scores), flips)
+            windows.append(window_matching(np.array(base), goal, env.dt))
+            scores.append(float(np.mean(windows[-1])))
+    return DesignResult(design.label(), tuple(scores), flips, tuple(float(v) for v in np.mean(windows, axis=0)))
 
 
 def runner_controller(runner: Any) -> Controller:

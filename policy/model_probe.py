@@ -78,7 +78,7 @@ if TYPE_CHECKING:
 
 __all__ = ["ActionResponse", "action_response", "response_figures", "HorizonResponse", "rollout_response",
            "GOAL_AXES", "goal_axis", "replay_by_goal_axis", "GaitResponse", "gait_actions", "gait_response",
-           "mpc_score", "main"]
+           "mpc_score", "mpc_windows", "main"]
 
 
 @dataclass(frozen=True)
@@ -291,7 +291,14 @@ def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (
     Each run is ``replans`` solves of horizon 20 (DDP iterations ``iters``: first solve, later
     ones), executing ``execute`` steps of each.
     """
-    from policy.evaluate import velocity_matching
+    windows = mpc_windows(model, design, iters, replans, seed, execute, sim)
+    return float(windows.mean()), [float(v) for v in windows.mean(axis=1)]
+
+
+def mpc_windows(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (10, 6), replans: int = 4,
+                seed: int = 0, execute: int = 10, sim: SimConfig | None = None) -> np.ndarray:
+    """V of MPC on the six test goals per goal and 10-step window ``[6, W]`` (:func:`mpc_score`'s runs)."""
+    from policy.evaluate import window_matching
     from policy.goals import DEFAULT_LIMITS, test_goal_velocities
     from policy.mbrl_config import TrajOptConfig
     from policy.mpc import ddp_planner, run_mpc
@@ -300,9 +307,8 @@ def mpc_score(model: torch.nn.Module, design: Design, iters: tuple[int, int] = (
     tcfg = TrajOptConfig(horizon=20, execute=execute, replans=replans, iters_first=iters[0], iters_after=iters[1])
     res = run_mpc(design, goals, ddp_planner(model, design, 20, DEFAULT_LIMITS.dt), tcfg,  # type: ignore[arg-type]
                   seed=seed, sim=sim)
-    scores = [float(velocity_matching(res.data.states[b, :, :12], res.data.goals[b], res.data.dt))
-              for b in range(len(goals))]
-    return float(np.mean(scores)), scores
+    return np.array([window_matching(res.data.states[b, :, :12], res.data.goals[b], res.data.dt)
+                     for b in range(len(goals))])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -352,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"simulating {world.describe()}", file=sys.stderr)
     if not args.json:
         print(f"{'design':8s} {'R2 x':>7s} {'R2 y':>7s} {'R2 yaw':>7s} {'gain x':>7s} {'gain y':>7s} {'gain yaw':>8s}"
-              + ("  MPC (+x +y +yaw -x -y -yaw)" if args.mpc else ""))
+              + ("  MPC (+x +y +yaw -x -y -yaw; by 10-step window)" if args.mpc else ""))
     for name in args.design:
         design = Design.from_name(name)
         res = action_response(model, design, args.samples, args.steps, sim=world)
@@ -376,10 +382,13 @@ def main(argv: list[str] | None = None) -> int:
             row["gait"] = None if gait is None else asdict(gait)
         mpc = ""
         if args.mpc:
-            mean, per_goal = mpc_score(model, design, (first, later), 40 // args.mpc_execute,
-                                       execute=args.mpc_execute, sim=world)
-            row["mpc_metric"], row["mpc_per_goal"] = mean, per_goal
-            mpc = f"  {mean:6.3f} (" + " ".join(f"{v:.2f}" for v in per_goal) + ")"
+            windows = mpc_windows(model, design, (first, later), 40 // args.mpc_execute,
+                                  execute=args.mpc_execute, sim=world)
+            mean, per_goal, per_window = float(windows.mean()), windows.mean(axis=1), windows.mean(axis=0)
+            row["mpc_metric"], row["mpc_per_goal"] = mean, [float(v) for v in per_goal]
+            row["mpc_per_window"] = [float(v) for v in per_window]
+            mpc = (f"  {mean:6.3f} (" + " ".join(f"{v:.2f}" for v in per_goal) + "; by window "
+                   + " ".join(f"{v:.2f}" for v in per_window) + ")")
         if args.json:
             print(json.dumps(row), flush=True)
         else:

@@ -72,6 +72,32 @@ def test_turning_controller_scores_on_yaw_goals_only() -> None:
     assert wrong.per_goal[2] < 0 and wrong.per_goal[5] < 0
 
 
+def test_per_window_results_show_when_in_a_run_a_controller_tracks() -> None:
+    d = Design.from_name("wnwwnw")
+    sign, mask = _yaw_per_drive(d), _drive_mask(d)
+    seen = {"goal": None, "steps": 0}
+
+    def turn_then_stop(states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+        # turns toward the goal for the first window of each test run, then stands still
+        if seen["goal"] is None or not np.array_equal(seen["goal"], goal):
+            seen["goal"], seen["steps"] = goal, 0
+        seen["steps"] += 1
+        return sign * np.sign(goal[2]) * 0.5 * mask * (seen["steps"] <= 10)
+
+    r = evaluate_design(d, turn_then_stop, EvalSettings(windows=3))
+    assert len(r.per_window) == 3
+    assert r.per_window[0] > 0.05 and abs(r.per_window[2]) < 0.02  # stopped: V of standing still, 0
+    assert np.mean(r.per_window) == pytest.approx(r.mean)  # the same windows, averaged the other way
+    js = eval_report.to_json([r])
+    assert js["designs"]["wnwwnw"]["per_window"] == list(r.per_window)
+    assert js["means_by_window"] == {"train": list(r.per_window), "all": list(r.per_window)}
+    assert "| train | " + " | ".join(f"{v:.3f}" for v in r.per_window) + " |" in eval_report.to_markdown([r])
+    # results read back from a CSV have no windows, and the reports leave them out
+    back = eval_report.from_csv(eval_report.to_csv([r]))
+    assert back[0].per_window == () and "means_by_window" not in eval_report.to_json(back)
+    assert "window 1" not in eval_report.to_markdown(back)
+
+
 def test_start_noise_makes_the_seed_matter_and_without_it_runs_are_identical() -> None:
     d = Design.from_name("wnwwnw")
     sign, mask = _yaw_per_drive(d), _drive_mask(d)

@@ -18,6 +18,7 @@ from policy.model_probe import (
     gait_response,
     goal_axis,
     mpc_score,
+    mpc_windows,
     replay_by_goal_axis,
     response_figures,
     rollout_response,
@@ -64,6 +65,9 @@ def test_mpc_on_a_model_that_predicts_no_change_does_not_move_the_robot() -> Non
     mean, per_goal = mpc_score(_still_model("wnwwnw"), Design.from_name("wnwwnw"), iters=(2, 1), replans=1)
     assert len(per_goal) == 6
     assert abs(mean) < 0.05 and max(abs(v) for v in per_goal) < 0.1, per_goal
+    windows = mpc_windows(_still_model("wnwwnw"), Design.from_name("wnwwnw"), iters=(2, 1), replans=2)
+    assert windows.shape == (6, 2)  # 6 goals, 2 solves x 10 steps = 2 windows
+    assert np.abs(windows).max() < 0.15, windows
 
 
 def test_probe_refuses_a_malformed_mpc_iterations_pair(capsys: pytest.CaptureFixture[str]) -> None:
