@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.add_argument(f"--{width.replace('_', '-')}", type=int, default=None,
                         help=f"the policy's {width.replace('_', ' ')} width (default: the run's [bc] setting)")
     ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="seed of the initialisation, batches and noise (default: the run's seed + the last iteration, "
+                         "as the run's own bc stage); another seed shows how much a cloning moves by chance")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
@@ -79,15 +82,17 @@ def main(argv: list[str] | None = None) -> int:
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
     its = args.iteration
     data = [bc_pairs(TrajData.concat([load_trajdata(loop.traj_path(i, n)) for i in its]), cfg.bc) for n in loop.names]
-    torch.manual_seed(cfg.seed + its[-1])
+    seed = cfg.seed + its[-1] if args.seed is None else args.seed
+    torch.manual_seed(seed)
     net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
     if args.init is not None:
         start, _ = load_checkpoint(args.init, kind="policy")
         net.load_state_dict(start.state_dict())  # refuses weights of other sizes
-    result = train_bc(net, data, cfg.bc, seed=cfg.seed + its[-1], progress=not args.quiet)
+    result = train_bc(net, data, cfg.bc, seed=seed, progress=not args.quiet)
     note = (f"behaviour cloning on {args.run} iteration {','.join(map(str, its))}, {result.steps} steps"
             + (", with mirror pairs" if cfg.bc.mirror else "")
-            + (f", warm-started from {args.init}" if args.init else ""))
+            + (f", warm-started from {args.init}" if args.init else "")
+            + (f", seed {seed}" if args.seed is not None else ""))
     save_checkpoint(args.out, net, loop.policy_manifest(its[-1], note=note, cloned_iterations=list(its)))
     results = _evaluate(args.out, loop.names, cfg, not args.quiet)
     means = eval_report.set_means(results)

@@ -180,14 +180,15 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert bc_rerun(["--run", str(run), "--iteration", "1,2", "--steps", "5", "--init", str(run / "policy"),
                      "--out", str(tmp_path / "rerun"), "--quiet"]) == 0
     again = json.loads((tmp_path / "rerun" / "manifest.json").read_text())
-    assert again["kind"] == "policy" and "warm-started from" in again["note"]
+    assert again["kind"] == "policy" and "warm-started from" in again["note"] and "seed" not in again["note"]
     assert again["iteration"] == 2 and again["cloned_iterations"] == [1, 2]
     # ... and fresh, into a policy of other widths, which its manifest records and the runtime builds
     assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--hidden", "20", "--message", "6",
-                     "--out", str(tmp_path / "wide"), "--quiet"]) == 0
+                     "--seed", "5", "--out", str(tmp_path / "wide"), "--quiet"]) == 0
     wide = json.loads((tmp_path / "wide" / "manifest.json").read_text())
     assert (wide["config"]["hidden"], wide["config"]["message"]) == (20, 6)
     assert wide["train_config"]["bc"]["hidden"] == 20 and wide["cloned_iterations"] == [2]
+    assert wide["note"].endswith(", seed 5")
     assert wide["config"]["internal"] == again["config"]["internal"]  # the run's own where not given
     wide_runner = PolicyRunner.from_checkpoint(tmp_path / "wide", Design.from_name("wnwwnw"))
     assert all(np.isfinite(o).all() for o in wide_runner.act([np.zeros(8)] + [np.zeros(3)] * 4))
