@@ -23,8 +23,8 @@ from policy.evaluate import DesignResult
 from policy.goals import TEST_GOAL_NAMES
 from policy.rundir import atomic_path, atomic_write_text
 
-__all__ = ["set_means", "window_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare_table", "box_plot", "write_all",
-           "main"]
+__all__ = ["set_means", "window_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare_table", "box_plot",
+           "write_all", "main"]
 
 REFERENCE = {"train": "0.66-0.71", "transfer": "0.59-0.61", "llllll": "0.73", "wnwwnw": "0.80"}
 """The authors' reference results (PAPER_FACTS.md)."""

@@ -376,13 +376,12 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "model.new_data_fraction", "model.mirror", "collect.periodic_per_joint",
                      "collect.gait_per_joint",
                      "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after",
-                     "trajopt.start_states", "bc.steps",
-                     "bc.max_seconds", "bc.mirror", "bc.data_iterations")
+                     "trajopt.start_states", "bc.steps", "bc.max_seconds", "bc.mirror", "bc.data_iterations")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
-start; the cloning budget, whether it
-clones mirror pairs and how many iterations' runs it clones). The sizes of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
+start; the cloning budget, whether it clones mirror pairs and how many iterations' runs it clones). The sizes
+of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")
 """Settings any resume may change: how the work is spread over the cores. Rollouts, MPC runs and evaluations
