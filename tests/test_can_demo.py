@@ -24,7 +24,9 @@ case from a broken CAN path.
 
 With the policy shipped after it (runs/soft, iterations 2 to 6; soft ground contacts in both demos)
 `python bench/can_vs_sim.py 3 2` on the idle machine gave at most 0.033 m/s, 0.061 rad/s and 0.012 in
-the metric (sim metric 0.412), inside the tolerances with more margin than before.
+the metric (sim metric 0.412), inside the tolerances with more margin than before. The policy shipped
+after that (the same runs, the cloning's learning rate annealed): at most 0.019 m/s, 0.022 rad/s and
+0.007 (sim metric 0.474).
 """
 
 from __future__ import annotations
