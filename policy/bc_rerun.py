@@ -30,14 +30,16 @@ import torch
 
 from modules_hw.catalog import DEFAULT_CATALOG
 from policy import eval_report
-from policy.bc import bc_pairs, train_bc
+from policy.bc import train_bc
 from policy.checkpoint import load_checkpoint, save_checkpoint
 from policy.mbrl import Loop, _evaluate
 from policy.mbrl_config import load_config
 from policy.policy_net import build_policy
 from policy.rundir import RunDir
 from policy.torch_setup import configure_torch
-from policy.trajdata import TrajData, load_trajdata
+
+WIDTHS = ("hidden", "internal", "message", "lstm_hidden")
+"""The ``[bc]`` network widths ``--hidden`` ... ``--lstm-hidden`` may override."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="beta-NLL exponent of the cloning loss in [0, 1] (default: the run's [bc] setting)")
     ap.add_argument("--mirror", action="store_true",
                     help="also clone every training pair's left/right mirror image (bc.mirror)")
-    for width in ("hidden", "internal", "message", "lstm_hidden"):
+    for width in WIDTHS:
         ap.add_argument(f"--{width.replace('_', '-')}", type=int, default=None,
                         help=f"the policy's {width.replace('_', ' ')} width (default: the run's [bc] setting)")
     ap.add_argument("--init", type=Path, default=None, help="policy checkpoint to start from (default: fresh)")
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         bc = replace(bc, nll_beta=args.nll_beta)
     if args.mirror:
         bc = replace(bc, mirror=True)
-    widths = {k: getattr(args, k) for k in ("hidden", "internal", "message", "lstm_hidden")}
+    widths = {k: getattr(args, k) for k in WIDTHS}
     if any(v is not None and v < 1 for v in widths.values()):
         ap.error(f"widths must be at least 1, got {widths}")
     bc = replace(bc, **{k: v for k, v in widths.items() if v is not None})
@@ -81,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
     its = args.iteration
-    data = [bc_pairs(TrajData.concat([load_trajdata(loop.traj_path(i, n)) for i in its]), cfg.bc) for n in loop.names]
+    data = loop.cloning_pairs(its)
     seed = cfg.seed + its[-1] if args.seed is None else args.seed
     torch.manual_seed(seed)
     net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())

@@ -198,11 +198,10 @@ class Loop:
         return starts
 
     def bc(self, i: int) -> dict[str, Any]:
-        from policy.bc import bc_pairs, train_bc
+        from policy.bc import train_bc
 
         its = self.cloned_iterations(i)
-        data = [bc_pairs(TrajData.concat([load_trajdata(self.traj_path(k, n)) for k in its]), self.cfg.bc)
-                for n in self.names]
+        data = self.cloning_pairs(its)
         torch.manual_seed(self.cfg.seed + i)
         net: ModularGNN = (
             load_checkpoint(self.policy_path(i - 1), kind="policy")[0].train()  # type: ignore[assignment]
@@ -213,6 +212,14 @@ class Loop:
         return {"bc_train_loss": result.train_loss, "bc_val_loss": result.val_loss,
                 "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs, "bc_steps": result.steps,
                 "bc_first_iteration": its[0]}
+
+    def cloning_pairs(self, iterations: Iterable[int]) -> list[Any]:
+        """Every design's behaviour-cloning pairs (:class:`policy.bc.BCData`) from the MPC runs of ``iterations``."""
+        from policy.bc import bc_pairs
+
+        its = list(iterations)
+        return [bc_pairs(TrajData.concat([load_trajdata(self.traj_path(k, n)) for k in its]), self.cfg.bc)
+                for n in self.names]
 
     def cloned_iterations(self, i: int) -> list[int]:
         """Whose MPC runs iteration ``i``'s cloning uses: the last ``bc.data_iterations`` up to ``i``."""

@@ -496,9 +496,9 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     soft_config = load_config(root / "cpu_soft.toml")
     assert soft_config == replace(gait_long48, sim=SimSection(contact_stiffness=30000.0))
     assert load_config(root / "cpu_soft6.toml") == replace(soft_config, iterations=6)
-    assert load_config(root / "cpu_soft8.toml") == replace(
-        soft_config, iterations=8, bc=replace(soft_config.bc, data_iterations=6, steps=10000, max_seconds=0.0))
     soft8 = load_config(root / "cpu_soft8.toml")
+    assert soft8 == replace(
+        soft_config, iterations=8, bc=replace(soft_config.bc, data_iterations=6, steps=10000, max_seconds=0.0))
     assert load_config(root / "cpu_soft9s.toml") == replace(
         soft8, iterations=9, trajopt=replace(soft8.trajopt, start_states="student"))
     soft = [p.name for p in root.glob("*.toml")
