@@ -10,6 +10,9 @@ fresh or from the weights of ``--init`` (a policy checkpoint of the same
 sizes, as later MBRL iterations warm-start from the previous one).
 ``--hidden``, ``--internal``, ``--message`` and ``--lstm-hidden`` clone a
 policy of other widths (fresh; the manifest records them).
+``--dagger DIR`` (repeatable) adds the DAgger labels of ``python -m policy.dagger``
+(``--dagger-repeat K``: each pair K times; the held-out pairs are drawn from the
+merged set, copies included).
 ``--iteration 1,2,3`` clones the runs of those iterations together (the
 paper clones only the latest; with a few hundred runs per iteration the
 students overfit it). Writes the checkpoint to ``--out`` and prints its
@@ -32,6 +35,7 @@ from modules_hw.catalog import DEFAULT_CATALOG
 from policy import eval_report
 from policy.bc import train_bc
 from policy.checkpoint import load_checkpoint, save_checkpoint
+from policy.dagger import with_dagger_pairs
 from policy.mbrl import Loop, _evaluate
 from policy.mbrl_config import load_config
 from policy.policy_net import build_policy
@@ -62,9 +66,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=None,
                     help="seed of the initialisation, batches and noise (default: the run's seed + the last iteration, "
                          "as the run's own bc stage); another seed shows how much a cloning moves by chance")
+    ap.add_argument("--dagger", type=Path, action="append", default=[],
+                    help="also clone the DAgger labels of this directory (python -m policy.dagger; repeatable)")
+    ap.add_argument("--dagger-repeat", type=int, default=1,
+                    help="append each DAgger pair this many times (oversampling; default 1)")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.dagger_repeat < 1:
+        ap.error(f"--dagger-repeat must be at least 1, got {args.dagger_repeat}")
     if args.nll_beta is not None and not 0.0 <= args.nll_beta <= 1.0:
         ap.error(f"--nll-beta must lie in [0, 1], got {args.nll_beta}")
     cfg = load_config(args.run / "config.toml")
@@ -84,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
     its = args.iteration
     data = loop.cloning_pairs(its)
+    if args.dagger:
+        data = with_dagger_pairs(data, args.dagger, cfg.bc, args.dagger_repeat)
     seed = cfg.seed + its[-1] if args.seed is None else args.seed
     torch.manual_seed(seed)
     net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
@@ -94,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     note = (f"behaviour cloning on {args.run} iteration {','.join(map(str, its))}, {result.steps} steps"
             + (", with mirror pairs" if cfg.bc.mirror else "")
             + (f", warm-started from {args.init}" if args.init else "")
-            + (f", seed {seed}" if args.seed is not None else ""))
+            + (f", seed {seed}" if args.seed is not None else "")
+            + (f", with the DAgger labels of {', '.join(map(str, args.dagger))} x{args.dagger_repeat}"
+               if args.dagger else ""))
     save_checkpoint(args.out, net, loop.policy_manifest(its[-1], note=note, cloned_iterations=list(its)))
     results = _evaluate(args.out, loop.names, cfg, not args.quiet)
     means = eval_report.set_means(results)

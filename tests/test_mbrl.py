@@ -196,6 +196,24 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
         bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--hidden", "0", "--out", str(tmp_path / "bad")])
     with pytest.raises(SystemExit):
         bc_rerun(["--run", str(run), "--iteration", "1,x", "--steps", "5", "--out", str(tmp_path / "bad")])
+    # DAgger: the run's policy drives, the teacher plans on iteration 2's model at the states it reached
+    from policy.dagger import load_dagger
+    from policy.dagger import main as dagger
+
+    assert dagger(["--run", str(run), "--model-iteration", "2", "--policy", str(run / "policy"), "--runs", "2",
+                   "--steps", "10", "--every", "3", "--workers", "1", "--out", str(tmp_path / "dagger")]) == 0
+    labels = load_dagger(tmp_path / "dagger" / "lnllnl.npz")
+    assert labels.states.shape[:2] == (2, 11) and labels.labelled.sum() >= 2
+    assert np.abs(labels.labels[labels.labelled]).max() <= 1.0
+    summary = json.loads((tmp_path / "dagger" / "summary.json").read_text())
+    assert summary["labels"] == sum(d["labels"] for d in summary["designs"]) > 0
+    assert all(-10 < d["student_metric"] <= 1 for d in summary["designs"])
+    assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--dagger", str(tmp_path / "dagger"),
+                     "--dagger-repeat", "2", "--out", str(tmp_path / "dag_policy"), "--quiet"]) == 0
+    assert "with the DAgger labels of" in json.loads((tmp_path / "dag_policy" / "manifest.json").read_text())["note"]
+    with pytest.raises(SystemExit):
+        dagger(["--run", str(run), "--model-iteration", "7", "--policy", str(run / "policy"), "--out",
+                str(tmp_path / "bad")])
     assert (run / "policy" / "weights.pt").read_bytes() == before  # the run is left alone
     rerun = PolicyRunner.from_checkpoint(tmp_path / "rerun", Design.from_name("lnllnl"))
     assert all(np.isfinite(o).all() for o in rerun.act([np.zeros(8)] + [np.zeros(6)] * 4))

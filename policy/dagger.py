@@ -1,0 +1,327 @@
+"""DAgger relabelling: the MPC teacher labels the states its student drives the robot to.
+
+    python -m policy.dagger --run runs/soft --model-iteration 8 --policy runs/soft/policy \\
+        --runs 24 --every 2 --out runs/soft/dagger_ship [--workers 2]
+
+The MPC runs the policy is cloned on follow the teacher's own trajectories;
+a student that errs a little drifts to states those runs never visit, and
+nothing there tells it how to recover (on the six test goals its metric
+falls from window to window while the teacher's holds, docs/policy_report.md).
+DAgger (Ross et al., 2011) closes that gap: drive the robot with the student,
+then ask the teacher what it would have done at each state visited.
+
+Per design: ``--runs`` goals drawn from the training distribution; the
+student (the checkpoint ``--policy``, each action applied one step late as
+in evaluation) drives the robot from the settled rest pose for ``steps``
+control steps in PyBullet (the run's ``[sim]`` world). At every ``every``-th
+upright state ``x_t`` the teacher solves one box-DDP plan on the learned
+model (``--model-iteration``'s checkpoint, the run's cost, ``iters_first``
+iterations, seeded by the student rolled out on the model, ``u_prev`` the
+student's last action, the tripod clock at ``t``), all of a design's
+states in one batch, and its first action is the label. The pair the
+cloning sees is the one of :func:`policy.bc.bc_pairs`: the observation
+``x_{t-1}`` (the policy's one-step latency) and the label at ``t``. The
+teacher's actions are not executed, so there is no applied torque to
+label: DAgger pairs carry velocity set points only (their torque mask is 0).
+
+Writes ``OUT/NAME.npz`` per design (format ``robotd-dagger`` 1: not MPC
+data, so the model refit never reads it) and ``OUT/summary.json``;
+``python -m policy.bc_rerun ... --dagger OUT`` clones on them beside the MPC runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from modules_hw.design import Design
+from policy.goals import DEFAULT_LIMITS, GoalLimits, sample_goal_velocities, velocity_to_displacement
+from policy.mbrl_config import BCConfig
+from policy.rundir import atomic_path
+
+__all__ = ["DaggerData", "DAGGER_FORMAT", "student_runs", "label_states", "dagger_pairs", "save_dagger",
+           "load_dagger", "load_dagger_dir", "with_dagger_pairs"]
+
+DAGGER_FORMAT = ("robotd-dagger", 1)
+"""(format, version) of the files."""
+
+
+@dataclass(frozen=True)
+class DaggerData:
+    """The student's runs of one design and the teacher's labels along them."""
+
+    design: Design
+    states: np.ndarray
+    """[N, T+1, S] flat module states the student reached (world frame)."""
+    actions: np.ndarray
+    """[N, T, A] the student's applied actions."""
+    labels: np.ndarray
+    """[N, T, A] the teacher's first action planned from ``states[:, t]``; NaN where not labelled."""
+    upright: np.ndarray
+    """[N, T] step t ended upright."""
+    goals: np.ndarray
+    """[N, 3] goal velocity per run (vx, vy [m/s], wz [rad/s], yaw frame)."""
+    dt: float = DEFAULT_LIMITS.dt
+
+    @property
+    def labelled(self) -> np.ndarray:
+        """[N, T] whether step t has a label."""
+        return np.isfinite(self.labels).all(-1)
+
+    def disagreement(self) -> np.ndarray:
+        """[N, T] mean |student action - teacher label| over the joints (NaN where not labelled)."""
+        return np.abs(self.actions - self.labels).mean(-1)
+
+
+def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, steps: int,
+                 sim: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(states [N, T+1, S], actions [N, T, A], upright [N, T])`` of the student's runs from rest.
+
+    Each action is computed from the state before the step it is applied in, as in evaluation.
+    """
+    from sim_backend.env import ModularEnv
+
+    goals = np.asarray(goal_velocities, float)
+    n, a = len(goals), design.num_joints
+    with ModularEnv(design, config=sim) as env:
+        states = np.zeros((n, steps + 1, env.state_dim))
+        actions = np.zeros((n, steps, a))
+        upright = np.zeros((n, steps), bool)
+        for b, goal in enumerate(goals):
+            current = observed = env.reset(seed=0)
+            states[b, 0] = env.flat_state()
+            alive = True
+            for t in range(steps):
+                u = np.asarray(controller(observed, goal), float)
+                result = env.step(u)
+                observed, current = current, result.states
+                actions[b, t] = u
+                states[b, t + 1] = env.flat_state()
+                alive = alive and not result.terminated
+                upright[b, t] = alive
+    return states, actions, upright
+
+
+def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, goal_velocities: np.ndarray,
+                 plan: Any, seed_fn: Any, iterations: int, every: int, horizon: int,
+                 limits: GoalLimits = DEFAULT_LIMITS, chunk: int = 512) -> np.ndarray:
+    """The teacher's labels ``[N, T, A]`` at every ``every``-th upright state from step 1 on (NaN elsewhere).
+
+    ``plan``/``seed_fn``: as :data:`policy.mpc.PlanFn`/:data:`policy.mpc.SeedFn`; the states are planned in
+    batches of at most ``chunk``.
+    """
+    n, steps, a = actions.shape
+    labels = np.full((n, steps, a), np.nan)
+    ts = np.arange(1, steps, every)
+    pick = [(b, t) for b in range(n) for t in ts if upright[b, t - 1]]
+    if not pick:
+        return labels
+    goals = torch.as_tensor(velocity_to_displacement(np.asarray(goal_velocities, float), limits), dtype=torch.float32)
+    for lo in range(0, len(pick), chunk):
+        part = pick[lo:lo + chunk]
+        bs = np.array([b for b, _ in part])
+        tt = np.array([t for _, t in part])
+        x0 = torch.as_tensor(states[bs, tt], dtype=torch.float32)
+        g = goals[bs]
+        seeds = seed_fn(x0, g).clamp(-1, 1) if seed_fn is not None else torch.zeros(horizon, len(part), a)
+        u_prev = torch.as_tensor(actions[bs, tt - 1], dtype=torch.float32)
+        controls, _ = plan(x0, g, seeds, u_prev, iterations, torch.as_tensor(tt * limits.dt, dtype=torch.float32))
+        labels[bs, tt] = controls[0].detach().clamp(-1, 1).double().numpy()
+    return labels
+
+
+def dagger_pairs(data: DaggerData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS) -> Any:
+    """The cloning pairs (:class:`policy.bc.BCData`): observation ``x_{t-1}``, the teacher's label at ``t``."""
+    from policy.bc import BCData
+    from policy.policy_net import PolicyLayout, noise_std
+
+    layout = PolicyLayout.of(data.design)
+    keep = data.labelled.copy()
+    keep[:, 0] = False  # the label at t pairs with the observation at t - 1
+    b, t = np.nonzero(keep)
+    goal = velocity_to_displacement(data.goals, limits)[b]
+    inputs = layout.inputs(data.states[b, t - 1], goal).reshape(-1, layout.in_dim)
+    u = np.clip(data.labels[b, t], -1, 1)
+    std = noise_std(data.design, cfg.noise_rpy, cfg.noise_ang_vel, cfg.noise_joint_angle, cfg.noise_joint_vel)
+    f = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)  # noqa: E731
+    zeros = torch.zeros(len(b), data.design.num_joints)
+    return BCData(data.design, f(inputs), f(u), zeros, zeros.clone(), f(std))
+
+
+def with_dagger_pairs(data: list[Any], dirs: list[Path], cfg: BCConfig, repeat: int = 1) -> list[Any]:
+    """``data`` (one :class:`policy.bc.BCData` per design) with the DAgger pairs of ``dirs`` appended per design,
+    each ``repeat`` times (oversampled: every step samples a design's pairs uniformly)."""
+    from policy.bc import BCData
+
+    if repeat < 1:
+        raise ValueError(f"repeat must be at least 1, got {repeat}")
+    out = []
+    for d in data:
+        name = d.design.label()
+        extra = [dagger_pairs(load_dagger_dir(p, [name])[name], cfg) for p in dirs] * repeat
+        parts = [d, *extra]
+        cat = lambda field: torch.cat([getattr(x, field) for x in parts])  # noqa: E731,B023
+        out.append(BCData(d.design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), d.noise))
+    return out
+
+
+def save_dagger(data: DaggerData, path: Path) -> Path:
+    """Write atomically (uncompressed npz, no pickle)."""
+    meta = {"format": DAGGER_FORMAT[0], "version": DAGGER_FORMAT[1], "design": data.design.label(),
+            "design_tree": data.design.to_tree(), "dt": data.dt}
+    arrays = {"states": data.states.astype(np.float32), "actions": data.actions.astype(np.float32),
+              "labels": data.labels.astype(np.float32), "upright": data.upright.astype(bool),
+              "goals": data.goals.astype(np.float32), "meta": np.array(json.dumps(meta))}
+    with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
+    return Path(path)
+
+
+def load_dagger(path: Path) -> DaggerData:
+    """Read one design's file; a file of another format or version is refused by name."""
+    with np.load(Path(path), allow_pickle=False) as z:
+        try:
+            meta = json.loads(str(z["meta"]))
+        except (KeyError, ValueError):
+            raise ValueError(f"{path}: not a DAgger label file (no readable meta)") from None
+        if (meta.get("format"), meta.get("version")) != DAGGER_FORMAT:
+            raise ValueError(f"{path}: not a DAgger label file of format {DAGGER_FORMAT[0]} version "
+                             f"{DAGGER_FORMAT[1]} (found {meta.get('format')} {meta.get('version')})")
+        return DaggerData(Design.from_json(meta["design_tree"]), z["states"].astype(np.float64),
+                          z["actions"].astype(np.float64), z["labels"].astype(np.float64), z["upright"],
+                          z["goals"].astype(np.float64), float(meta["dt"]))
+
+
+def load_dagger_dir(path: Path, names: list[str]) -> dict[str, DaggerData]:
+    """``path/NAME.npz`` of each design in ``names``; a missing one is an error naming it."""
+    missing = [n for n in names if not (Path(path) / f"{n}.npz").exists()]
+    if missing:
+        raise FileNotFoundError(f"{path}: no DAgger labels for {', '.join(missing)}")
+    return {n: load_dagger(Path(path) / f"{n}.npz") for n in names}
+
+
+# -- the command ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Task:
+    """One design's relabelling (picklable for worker processes)."""
+
+    design: str
+    goals: np.ndarray
+    model: Path
+    policy: Path
+    out: Path
+    steps: int
+    every: int
+    iterations: int
+    horizon: int
+    gait_amplitude: float
+    sim: Any
+    threads: int | None
+
+
+def _label_design(task: _Task) -> dict[str, Any]:
+    from policy.checkpoint import load_checkpoint
+    from policy.evaluate import WINDOW, velocity_matching
+    from policy.mbrl import CheckpointPolicy
+    from policy.mpc import ddp_planner, policy_seeder
+    from policy.torch_setup import configure_torch
+
+    configure_torch(task.threads)
+    design = Design.from_name(task.design)
+    tic = time.perf_counter()
+    states, actions, upright = student_runs(design, CheckpointPolicy(task.policy)(design), task.goals, task.steps,
+                                            task.sim)
+    drive = time.perf_counter() - tic
+    model, _ = load_checkpoint(task.model, kind="model")
+    model.requires_grad_(False)
+    policy, _ = load_checkpoint(task.policy, kind="policy")
+    tic = time.perf_counter()
+    labels = label_states(states, actions, upright, task.goals,
+                          ddp_planner(model, design, task.horizon, DEFAULT_LIMITS.dt, task.gait_amplitude),
+                          policy_seeder(policy, model, design, task.horizon), task.iterations, task.every,
+                          task.horizon)
+    data = DaggerData(design, states, actions, labels, upright, task.goals)
+    save_dagger(data, task.out)
+    gap = data.disagreement()
+    quarter = np.array_split(np.arange(task.steps), 4)
+    return {
+        "design": task.design, "labels": int(data.labelled.sum()), "seconds_drive": drive,
+        "seconds_label": time.perf_counter() - tic,
+        "student_metric": (float(np.mean([velocity_matching(states[b, :, :12], task.goals[b], DEFAULT_LIMITS.dt)
+                                          for b in range(len(task.goals))]))
+                           if task.steps >= WINDOW else None),  # the metric needs one 10-step window
+        "flipped": int((~upright[:, -1]).sum()),
+        "disagreement_by_quarter": [float(np.nanmean(gap[:, q])) for q in quarter],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tqdm import tqdm
+
+    from policy.evaluate import default_workers
+    from policy.mbrl_config import load_config
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, required=True, help="a run directory of robotd train (its config and model)")
+    ap.add_argument("--model-iteration", type=int, required=True, help="whose model the teacher plans on")
+    ap.add_argument("--policy", type=Path, required=True, help="the student: a policy checkpoint")
+    ap.add_argument("--runs", type=int, default=24, help="student runs per design (goals from the training "
+                                                        "distribution; default 24)")
+    ap.add_argument("--steps", type=int, default=None, help="steps per run (default: the run's MPC run length)")
+    ap.add_argument("--every", type=int, default=2, help="label every k-th state (default 2)")
+    ap.add_argument("--iterations", type=int, default=None, help="DDP iterations per label (default: iters_first)")
+    ap.add_argument("--designs", default=None, help="comma list (default: the run's training designs)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the goals")
+    ap.add_argument("--workers", type=int, default=None, help="processes (default: the run's trajopt workers)")
+    ap.add_argument("--out", type=Path, required=True, help="directory to write NAME.npz and summary.json to")
+    args = ap.parse_args(argv)
+    if args.runs < 1 or args.every < 1 or (args.steps is not None and args.steps < 2):
+        ap.error("--runs and --every must be at least 1 and --steps at least 2")
+    cfg = load_config(args.run / "config.toml")
+    model = args.run / f"iter{args.model_iteration}" / "model"
+    if not (model / "manifest.json").exists():
+        ap.error(f"{model}: no model checkpoint (has iteration {args.model_iteration} run its model stage?)")
+    t = cfg.trajopt
+    names = args.designs.split(",") if args.designs else list(cfg.designs)
+    steps = args.steps or t.replans * t.execute
+    workers = default_workers(args.workers if args.workers is not None else t.workers)
+    rng = np.random.default_rng([args.seed, 20111])
+    tasks = [_Task(n, sample_goal_velocities(rng, args.runs, stratified=t.stratified_goals), model, args.policy,
+                   args.out / f"{n}.npz", steps, args.every, args.iterations or t.iters_first, t.horizon,
+                   t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads) for n in names]
+    args.out.mkdir(parents=True, exist_ok=True)
+    tic = time.perf_counter()
+    if workers <= 1:
+        outs = [_label_design(task) for task in tqdm(tasks, desc="dagger", unit="design")]
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            outs = list(tqdm(pool.map(_label_design, tasks), desc="dagger", unit="design", total=len(tasks)))
+    for o in outs:
+        metric = "-" if o["student_metric"] is None else f"{o['student_metric']:.3f}"
+        print(f"{o['design']}: {o['labels']} labels, student {metric}, flipped {o['flipped']}, "
+              f"|student - teacher| by quarter {' '.join(f'{v:.3f}' for v in o['disagreement_by_quarter'])}, "
+              f"label {o['seconds_label']:.0f} s", file=sys.stderr)
+    summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
+               "runs": args.runs, "steps": steps, "every": args.every, "iterations": tasks[0].iterations,
+               "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
+               "labels": sum(o["labels"] for o in outs)}
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps({k: summary[k] for k in ("labels", "seconds")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

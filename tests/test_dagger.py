@@ -1,0 +1,135 @@
+"""DAgger relabelling: the student's runs in PyBullet, the teacher's labels at the states they visit, the pairs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from modules_hw.design import Design
+from policy.bc import BCData, bc_pairs
+from policy.dagger import (
+    DaggerData,
+    dagger_pairs,
+    label_states,
+    load_dagger,
+    load_dagger_dir,
+    save_dagger,
+    student_runs,
+    with_dagger_pairs,
+)
+from policy.goals import DEFAULT_LIMITS, velocity_to_displacement
+from policy.mbrl_config import BCConfig
+from policy.policy_net import PolicyLayout
+from policy.trajdata import TrajData, save_trajdata
+
+CAR = Design.from_name("wnwwnw")
+
+
+def _drive(module_states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+    return np.full(CAR.num_joints, float(np.sign(goal[0])))  # every joint at full speed, the goal's way
+
+
+@pytest.fixture(scope="module")
+def car_runs() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    goals = np.array([[0.2, 0.0, 0.0], [-0.2, 0.0, 0.0]])
+    return (*student_runs(CAR, _drive, goals, 8), goals)
+
+
+def test_student_runs_record_the_states_reached_and_the_actions_applied(car_runs) -> None:  # type: ignore[no-untyped-def]
+    states, actions, upright, goals = car_runs
+    assert states.shape[:2] == (2, 9) and actions.shape == (2, 8, CAR.num_joints) and upright.all()
+    np.testing.assert_array_equal(actions[0], 1.0)
+    np.testing.assert_array_equal(actions[1], -1.0)
+    np.testing.assert_allclose(states[1, 0], states[0, 0])  # both from the same settled rest pose
+    assert np.isfinite(states).all() and np.abs(states[:, -1, 6:12]).max() > 1e-2  # it got going
+
+
+def test_labels_are_the_first_planned_action_from_every_kth_upright_state(car_runs) -> None:  # type: ignore[no-untyped-def]
+    states, actions, upright, goals = car_runs
+    upright = upright.copy()
+    upright[1, 4:] = False  # run 1 "flipped" in step 4: states 5.. are not labelled
+    calls: list[dict[str, torch.Tensor]] = []
+    a = CAR.num_joints
+
+    def plan(x0, g, seeds, u_prev, iterations, t0):  # type: ignore[no-untyped-def]
+        calls.append({"x0": x0, "g": g, "u_prev": u_prev, "t0": t0, "iterations": torch.tensor(iterations)})
+        first = torch.tanh(x0[:, :a]) * 0.5  # a label that depends on the start state
+        return torch.stack([first] + [seeds[k] for k in range(1, len(seeds))]), x0.new_zeros(len(x0))
+
+    def seed_fn(x0, g):  # type: ignore[no-untyped-def]
+        return torch.zeros(5, len(x0), a)
+
+    labels = label_states(states, actions, upright, goals, plan, seed_fn, iterations=3, every=3, horizon=5,
+                          chunk=4)
+    labelled = np.isfinite(labels).all(-1)
+    expect = np.zeros_like(labelled)
+    expect[0, [1, 4, 7]] = True
+    expect[1, [1, 4]] = True  # state 7 of run 1 came after the flip
+    np.testing.assert_array_equal(labelled, expect)
+    np.testing.assert_allclose(labels[0, 4], 0.5 * np.tanh(states[0, 4, :a]), atol=1e-6)
+    assert [len(c["x0"]) for c in calls] == [4, 1]  # five states in batches of at most four
+    t0 = torch.cat([c["t0"] for c in calls]).numpy()
+    np.testing.assert_allclose(t0, np.array([1, 4, 7, 1, 4]) * DEFAULT_LIMITS.dt, rtol=1e-6)
+    u_prev = torch.cat([c["u_prev"] for c in calls]).numpy()
+    np.testing.assert_allclose(u_prev, actions[[0, 0, 0, 1, 1], [0, 3, 6, 0, 3]])  # the student's last action
+    g = torch.cat([c["g"] for c in calls]).numpy()
+    np.testing.assert_allclose(g, velocity_to_displacement(goals, DEFAULT_LIMITS)[[0, 0, 0, 1, 1]], rtol=1e-6)
+    assert all(int(c["iterations"]) == 3 for c in calls)
+
+
+def _data(car_runs, every: int = 2) -> DaggerData:  # type: ignore[no-untyped-def]
+    states, actions, upright, goals = car_runs
+    labels = np.full(actions.shape, np.nan)
+    labels[:, ::every] = np.linspace(-0.9, 0.9, CAR.num_joints)
+    return DaggerData(CAR, states, actions, labels, upright, goals)
+
+
+def test_pairs_take_the_observation_one_step_before_the_label_and_no_torque(car_runs) -> None:  # type: ignore[no-untyped-def]
+    data = _data(car_runs)
+    cfg = BCConfig()
+    pairs = dagger_pairs(data, cfg)
+    assert len(pairs) == 2 * 3  # labels at t = 2, 4, 6 (t = 0 has no observation before it)
+    layout = PolicyLayout.of(CAR)
+    goal = velocity_to_displacement(data.goals, DEFAULT_LIMITS)
+    expect = layout.inputs(data.states[0, 1], goal[0])
+    np.testing.assert_allclose(pairs.inputs[0].numpy(), expect, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(pairs.u[0].numpy(), data.labels[0, 2], rtol=1e-6)
+    assert float(pairs.tau_mask.sum()) == 0.0  # velocity labels only
+    # the same convention as the MPC pairs: a run whose "executed actions" are the labels gives the same pairs
+    traj = TrajData(CAR, data.states, np.nan_to_num(data.labels), np.zeros_like(data.actions),
+                    data.labelled & data.upright, data.goals)
+    mpc = bc_pairs(traj, cfg)
+    np.testing.assert_allclose(mpc.inputs.numpy(), pairs.inputs.numpy(), atol=1e-6)
+    np.testing.assert_allclose(mpc.u.numpy(), pairs.u.numpy(), atol=1e-6)
+
+
+def test_files_round_trip_and_other_files_are_refused_by_name(car_runs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    data = _data(car_runs)
+    back = load_dagger(save_dagger(data, tmp_path / "wnwwnw.npz"))
+    assert back.design.label() == "wnwwnw"
+    np.testing.assert_allclose(back.labels, data.labels, atol=1e-6)
+    np.testing.assert_array_equal(back.labelled, data.labelled)
+    np.testing.assert_allclose(back.disagreement(), data.disagreement(), atol=1e-6)
+    traj = TrajData(CAR, data.states, data.actions, data.actions, data.upright, data.goals)
+    save_trajdata(traj, tmp_path / "mpc" / "wnwwnw.npz")
+    with pytest.raises(ValueError, match="not a DAgger label file of format robotd-dagger"):
+        load_dagger(tmp_path / "mpc" / "wnwwnw.npz")
+    with pytest.raises(FileNotFoundError, match="no DAgger labels for lnllnl"):
+        load_dagger_dir(tmp_path, ["wnwwnw", "lnllnl"])
+
+
+def test_merged_pairs_append_each_design_s_labels_repeat_times(car_runs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    data = _data(car_runs)
+    save_dagger(data, tmp_path / "wnwwnw.npz")
+    cfg = BCConfig()
+    mpc = BCData(CAR, torch.zeros(5, PolicyLayout.of(CAR).in_dim), torch.zeros(5, CAR.num_joints),
+                 torch.ones(5, CAR.num_joints), torch.ones(5, CAR.num_joints), torch.ones(PolicyLayout.of(CAR).in_dim))
+    merged = with_dagger_pairs([mpc], [tmp_path], cfg, repeat=3)[0]
+    assert len(merged) == 5 + 3 * 6
+    assert float(merged.tau_mask[:5].sum()) == 5 * CAR.num_joints and float(merged.tau_mask[5:].sum()) == 0
+    np.testing.assert_allclose(merged.u[5:11].numpy(), merged.u[11:17].numpy())
+    with pytest.raises(ValueError, match="repeat must be at least 1"):
+        with_dagger_pairs([mpc], [tmp_path], cfg, repeat=0)
