@@ -50,7 +50,8 @@ from policy.mbrl_config import BCConfig
 from policy.rundir import atomic_path
 
 __all__ = ["DaggerData", "DAGGER_FORMAT", "student_runs", "label_states", "dagger_pairs", "save_dagger",
-           "load_dagger", "load_dagger_dir", "with_dagger_pairs"]
+           "load_dagger", "load_dagger_dir", "with_dagger_pairs",
+           "DaggerTask", "make_tasks", "label_designs", "summarise"]
 
 DAGGER_FORMAT = ("robotd-dagger", 1)
 """(format, version) of the files."""
@@ -214,7 +215,7 @@ def load_dagger_dir(path: Path, names: list[str]) -> dict[str, DaggerData]:
 
 
 @dataclass(frozen=True)
-class _Task:
+class DaggerTask:
     """One design's relabelling (picklable for worker processes)."""
 
     design: str
@@ -231,7 +232,47 @@ class _Task:
     threads: int | None
 
 
-def _label_design(task: _Task) -> dict[str, Any]:
+def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, model: Path, policy: Path, out: Path,
+               every: int, workers: int, steps: int | None = None, iterations: int | None = None) -> list[DaggerTask]:
+    """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
+    ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length)
+    and ``iterations`` (default: ``trajopt.iters_first``)."""
+    t = cfg.trajopt
+    return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
+                       out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
+                       t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads)
+            for n in names]
+
+
+def label_designs(tasks: list[DaggerTask], workers: int, progress: bool = True) -> list[dict[str, Any]]:
+    """Relabel every task's design (``workers`` processes), write ``task.out``; each design's figures."""
+    from tqdm import tqdm
+
+    if workers <= 1:
+        return [_label_design(task) for task in tqdm(tasks, desc="dagger", unit="design", disable=not progress)]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        return list(tqdm(pool.map(_label_design, tasks), desc="dagger", unit="design", total=len(tasks),
+                         disable=not progress))
+
+
+def summarise(outs: list[dict[str, Any]]) -> dict[str, float]:
+    """Set figures of :func:`label_designs`' results: labels, the student's metric, |student - teacher| by quarter."""
+    metrics = [o["student_metric"] for o in outs if o["student_metric"] is not None]
+    quarters = [_mean_finite(col) for col in np.array([o["disagreement_by_quarter"] for o in outs], float).T]
+    return {"dagger_labels": sum(o["labels"] for o in outs),
+            "dagger_student_metric": float(np.mean(metrics)) if metrics else float("nan"),
+            "dagger_flipped": sum(o["flipped"] for o in outs),
+            **{f"dagger_disagreement_q{k + 1}": float(v) for k, v in enumerate(quarters)}}
+
+
+def _mean_finite(values: np.ndarray) -> float:
+    """The mean of the finite entries (NaN when there are none, e.g. a quarter of a run with no label)."""
+    finite = np.asarray(values, float)[np.isfinite(values)]
+    return float(finite.mean()) if finite.size else float("nan")
+
+
+def _label_design(task: DaggerTask) -> dict[str, Any]:
     from policy.checkpoint import load_checkpoint
     from policy.evaluate import WINDOW, velocity_matching
     from policy.mbrl import CheckpointPolicy
@@ -263,13 +304,11 @@ def _label_design(task: _Task) -> dict[str, Any]:
                                           for b in range(len(task.goals))]))
                            if task.steps >= WINDOW else None),  # the metric needs one 10-step window
         "flipped": int((~upright[:, -1]).sum()),
-        "disagreement_by_quarter": [float(np.nanmean(gap[:, q])) for q in quarter],
+        "disagreement_by_quarter": [_mean_finite(gap[:, q]) for q in quarter],
     }
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tqdm import tqdm
-
     from policy.evaluate import default_workers
     from policy.mbrl_config import load_config
 
@@ -297,18 +336,11 @@ def main(argv: list[str] | None = None) -> int:
     names = args.designs.split(",") if args.designs else list(cfg.designs)
     steps = args.steps or t.replans * t.execute
     workers = default_workers(args.workers if args.workers is not None else t.workers)
-    rng = np.random.default_rng([args.seed, 20111])
-    tasks = [_Task(n, sample_goal_velocities(rng, args.runs, stratified=t.stratified_goals), model, args.policy,
-                   args.out / f"{n}.npz", steps, args.every, args.iterations or t.iters_first, t.horizon,
-                   t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads) for n in names]
+    tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
+                       args.out, args.every, workers, steps, args.iterations)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
-    if workers <= 1:
-        outs = [_label_design(task) for task in tqdm(tasks, desc="dagger", unit="design")]
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            outs = list(tqdm(pool.map(_label_design, tasks), desc="dagger", unit="design", total=len(tasks)))
+    outs = label_designs(tasks, workers)
     for o in outs:
         metric = "-" if o["student_metric"] is None else f"{o['student_metric']:.3f}"
         print(f"{o['design']}: {o['labels']} labels, student {metric}, flipped {o['flipped']}, "
@@ -317,9 +349,9 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
                "runs": args.runs, "steps": steps, "every": args.every, "iterations": tasks[0].iterations,
                "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
-               "labels": sum(o["labels"] for o in outs)}
+               **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    print(json.dumps({k: summary[k] for k in ("labels", "seconds")}))
+    print(json.dumps({k: v for k, v in summary.items() if k.startswith("dagger_") or k == "seconds"}))
     return 0
 
 

@@ -10,8 +10,12 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
    ``trajopt_i`` MPC with box-DDP on the model, executed in PyBullet
                  (seeds zeros in iteration 1, then the policy on the model;
                  starts from rest, then partly resampled earlier states);
-   ``bc_i``      behaviour cloning of the GNN policy on iteration i's data,
-                 warm-started from the previous policy;
+   ``dagger_i``  (``[dagger] runs_per_design`` > 0, i > 1; not in the paper)
+                 the previous policy drives every design in PyBullet and
+                 the MPC teacher on model i labels the states it reaches
+                 (:mod:`policy.dagger`);
+   ``bc_i``      behaviour cloning of the GNN policy on iteration i's data
+                 (and its DAgger labels), warm-started from the previous policy;
    ``eval_i``    the velocity-matching metric of the policy in PyBullet;
 3. ``final``: the best iteration's policy (by its mean metric on the
    per-iteration designs) evaluated on ``eval.final_designs`` and exported
@@ -105,6 +109,9 @@ class Loop:
     def traj_path(self, i: int, name: str) -> Path:
         return self.it_dir(i) / "trajopt" / f"{name}.npz"
 
+    def dagger_path(self, i: int) -> Path:
+        return self.it_dir(i) / "dagger"
+
     # -- the loop ---------------------------------------------------------------
 
     def execute(self) -> dict[str, Any]:
@@ -112,6 +119,8 @@ class Loop:
         for i in range(1, self.cfg.iterations + 1):
             self.run.run_stage(f"model_{i}", lambda i=i: self.model(i))  # type: ignore[misc]
             self.run.run_stage(f"trajopt_{i}", lambda i=i: self.trajopt(i))  # type: ignore[misc]
+            if i > 1 and self.cfg.dagger.runs_per_design > 0:
+                self.run.run_stage(f"dagger_{i}", lambda i=i: self.dagger(i))  # type: ignore[misc]
             self.run.run_stage(f"bc_{i}", lambda i=i: self.bc(i))  # type: ignore[misc]
             self.run.run_stage(f"eval_{i}", lambda i=i: self.evaluate(i))  # type: ignore[misc]
         return self.run.run_stage("final", lambda: finalise(self.run.path, self.cfg, self.progress))
@@ -197,6 +206,19 @@ class Loop:
         starts[:n_re] = picked
         return starts
 
+    def dagger(self, i: int) -> dict[str, Any]:
+        """The previous iteration's student drives, the teacher on model ``i`` labels (:mod:`policy.dagger`)."""
+        from policy.dagger import label_designs, make_tasks, summarise
+
+        d = self.cfg.dagger
+        workers = default_workers(self.cfg.trajopt.workers)
+        tasks = make_tasks(self.cfg, self.names, np.random.default_rng([self.cfg.seed, i, 20111]),
+                           d.runs_per_design, self.model_path(i), self.policy_path(i - 1), self.dagger_path(i),
+                           d.every, workers)
+        self.dagger_path(i).mkdir(parents=True, exist_ok=True)
+        outs = label_designs(tasks, workers, self.progress)
+        return {**summarise(outs), **{f"dagger_student_metric_{o['design']}": o["student_metric"] for o in outs}}
+
     def bc(self, i: int) -> dict[str, Any]:
         from policy.bc import train_bc
 
@@ -214,12 +236,16 @@ class Loop:
                 "bc_first_iteration": its[0]}
 
     def cloning_pairs(self, iterations: Iterable[int]) -> list[Any]:
-        """Every design's behaviour-cloning pairs (:class:`policy.bc.BCData`) from the MPC runs of ``iterations``."""
+        """Every design's behaviour-cloning pairs (:class:`policy.bc.BCData`) from the MPC runs of ``iterations``
+        and the DAgger labels of those of them that have a finished ``dagger`` stage (``dagger.repeat`` times)."""
         from policy.bc import bc_pairs
+        from policy.dagger import with_dagger_pairs
 
         its = list(iterations)
-        return [bc_pairs(TrajData.concat([load_trajdata(self.traj_path(k, n)) for k in its]), self.cfg.bc)
-                for n in self.names]
+        pairs = [bc_pairs(TrajData.concat([load_trajdata(self.traj_path(k, n)) for k in its]), self.cfg.bc)
+                 for n in self.names]
+        labelled = [self.dagger_path(k) for k in its if self.run.done(f"dagger_{k}")]
+        return with_dagger_pairs(pairs, labelled, self.cfg.bc, self.cfg.dagger.repeat) if labelled else pairs
 
     def cloned_iterations(self, i: int) -> list[int]:
         """Whose MPC runs iteration ``i``'s cloning uses: the last ``bc.data_iterations`` up to ``i``."""
@@ -239,7 +265,9 @@ class Loop:
         eval_report.write_all(results, self.it_dir(i) / "eval")
         means = eval_report.set_means(results)
         row: dict[str, Any] = {"iteration": i}
-        for stage in (f"model_{i}", f"trajopt_{i}", f"bc_{i}"):
+        for stage in (f"model_{i}", f"trajopt_{i}", f"dagger_{i}", f"bc_{i}"):
+            if not self.run.done(stage):
+                continue  # a dagger stage the config does not run
             row.update({k: v for k, v in self.run.summary(stage).items() if isinstance(v, int | float)})
         row.update({f"policy_metric_{k}": v for k, v in means.items()})
         self.run.append_metrics(row)
@@ -383,11 +411,13 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "model.new_data_fraction", "model.mirror", "collect.periodic_per_joint",
                      "collect.gait_per_joint",
                      "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after",
-                     "trajopt.start_states", "bc.steps", "bc.max_seconds", "bc.mirror", "bc.data_iterations")
+                     "trajopt.start_states", "bc.steps", "bc.max_seconds", "bc.mirror", "bc.data_iterations",
+                     "dagger.runs_per_design", "dagger.every", "dagger.repeat")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
-start; the cloning budget, whether it clones mirror pairs and how many iterations' runs it clones). The sizes
+start; the cloning budget, whether it clones mirror pairs and how many iterations' runs it clones; whether and
+how much the student's states are relabelled). The sizes
 of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")

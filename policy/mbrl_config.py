@@ -1,7 +1,7 @@
 """Configuration of the MBRL training run (``robotd train --config FILE``).
 
 A TOML file with top-level keys of :class:`MBRLConfig` and one table per
-section (``[sim]``, ``[collect]``, ``[model]``, ``[trajopt]``, ``[bc]``, ``[eval]``).
+section (``[sim]``, ``[collect]``, ``[model]``, ``[trajopt]``, ``[bc]``, ``[dagger]``, ``[eval]``).
 Every key is optional (defaults are the paper's numbers where it gives
 them); unknown keys are errors, so a typo never goes unnoticed.
 ``configs/paper.toml`` holds the paper's sizes, ``configs/cpu.toml`` a run
@@ -40,6 +40,7 @@ __all__ = [
     "TrajOptConfig",
     "START_STATES",
     "BCConfig",
+    "DaggerConfig",
     "EvalConfig",
     "MBRLConfig",
     "load_config",
@@ -283,6 +284,25 @@ class BCConfig:
 
 
 @dataclass(frozen=True)
+class DaggerConfig:
+    """DAgger relabelling (``[dagger]``, :mod:`policy.dagger`; not in the paper): from the second iteration
+    on, the previous iteration's student drives every training design in simulation and the MPC teacher on
+    the new model labels the states it reaches; the cloning takes those labels beside the MPC runs."""
+
+    runs_per_design: int = 0
+    """Student runs per design and iteration, goals from the training distribution (0: off, the paper's)."""
+    every: int = 2
+    """Label every k-th state of a run (each label is one box-DDP plan of ``trajopt.iters_first`` iterations)."""
+    repeat: int = 4
+    """Each label is cloned this many times (oversampled beside the MPC runs' pairs)."""
+
+    def __post_init__(self) -> None:
+        if self.runs_per_design < 0 or self.every < 1 or self.repeat < 1:
+            raise TrainConfigError(f"[dagger]: runs_per_design must be 0 (off) or more and every and repeat at "
+                                   f"least 1, got {self.runs_per_design!r}, {self.every!r}, {self.repeat!r}")
+
+
+@dataclass(frozen=True)
 class EvalConfig:
     """Evaluation with the velocity-matching metric in PyBullet."""
 
@@ -313,6 +333,7 @@ class MBRLConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
     bc: BCConfig = field(default_factory=BCConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def __post_init__(self) -> None:

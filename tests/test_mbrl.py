@@ -105,12 +105,12 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert first_final["summary"]["best_iteration"] == 1 and not (run / "stages" / "model_2.json").exists()
 
     # the finished run goes on for a second iteration when its config asks for one more, here with
-    # the beta-NLL loss for the refit, periodic and gait rollouts beside the splines, and a cloning on both
-    # iterations' MPC runs (settings an extension may change), written as a config on top of the first one
-    # (base = ...)
+    # the beta-NLL loss for the refit, periodic and gait rollouts beside the splines, DAgger labels of the
+    # first policy's states and a cloning on both iterations' MPC runs (settings an extension may change),
+    # written as a config on top of the first one (base = ...)
     more = tmp_path / "more.toml"
     more.write_text('base = "tiny.toml"\niterations = 2\n\n[collect]\nperiodic_per_joint = 1\ngait_per_joint = 1\n'
-                    "\n[model]\nnll_beta = 1.0\n\n[bc]\ndata_iterations = 2\n")
+                    "\n[model]\nnll_beta = 1.0\n\n[bc]\ndata_iterations = 2\n\n[dagger]\nruns_per_design = 2\n")
     assert not (run / "data" / "periodic").exists() and not (run / "data" / "gait").exists()
     third = _train(more, run)
     out, _ = third.communicate(timeout=240)
@@ -122,7 +122,7 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     log = (run / "train.log").read_text()
     assert "extending the run from 1 to 2 iterations" in log
     assert ("from iteration 2 on: bc.data_iterations 1 -> 2, collect.gait_per_joint 0 -> 1, "
-            "collect.periodic_per_joint 0 -> 1, model.nll_beta 0.0 -> 1.0") in log
+            "collect.periodic_per_joint 0 -> 1, dagger.runs_per_design 0 -> 2, model.nll_beta 0.0 -> 1.0") in log
     assert "from iteration 2 on: threads 2 -> 1" in log  # back to the config's own
     changes = json.loads((run / "config_changes.json").read_text())
     assert changes[0] == {"from_iteration": 1, "changes": {"threads": [1, 2]}}
@@ -130,6 +130,7 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert changes[1:-1] == [{"from_iteration": 2, "changes": {"bc.data_iterations": [1, 2],
                                                          "collect.gait_per_joint": [0, 1],
                                                          "collect.periodic_per_joint": [0, 1],
+                                                         "dagger.runs_per_design": [0, 2],
                                                          "model.nll_beta": [0.0, 1.0]}}]
     periodic = {n: load_rollouts(run / "data" / "periodic" / f"{n}.npz") for n in ("wnwwnw", "lnllnl")}
     assert {n: (len(r), r.meta["actions"]) for n, r in periodic.items()} == {"wnwwnw": (8, "periodic"),
@@ -143,18 +144,30 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert model_2["model_train_episodes"] == model_1["model_train_episodes"] + 3 * 2 + 20 + 12
     trained = lambda i: json.loads((run / f"iter{i}" / "model" / "manifest.json").read_text())["train"]  # noqa: E731
     assert trained(1)["nll_beta"] == 0.0 and trained(2)["nll_beta"] == 1.0
-    # the second cloning took the MPC runs of both iterations, the first its own
+    # DAgger (from iteration 2 on): the first policy drove both designs twice, the teacher labelled every
+    # second state on the second model
+    assert not (run / "stages" / "dagger_1.json").exists() and (run / "stages" / "dagger_2.json").exists()
+    from policy.dagger import dagger_pairs, load_dagger
+
+    labelled = {n: load_dagger(run / "iter2" / "dagger" / f"{n}.npz") for n in ("wnwwnw", "lnllnl")}
+    assert all(d.states.shape[0] == 2 and d.labelled.sum() > 0 for d in labelled.values())
+    dagger_2 = json.loads((run / "stages" / "dagger_2.json").read_text())["summary"]
+    assert dagger_2["dagger_labels"] == sum(int(d.labelled.sum()) for d in labelled.values())
+    metrics = list(csv.DictReader((run / "metrics.csv").open()))
+    assert metrics[0]["dagger_labels"] == "" and int(metrics[1]["dagger_labels"]) == dagger_2["dagger_labels"]
+    # the second cloning took the MPC runs of both iterations and the DAgger labels (4 copies), the first its own
     bc_1, bc_2 = (json.loads((run / "stages" / f"bc_{i}.json").read_text())["summary"] for i in (1, 2))
-    def trained_pairs(its: tuple[int, ...]) -> int:  # all valid pairs less the 10% held out per design
+    def trained_pairs(its: tuple[int, ...], repeat: int = 0) -> int:  # all valid pairs less the 10% held out
         sizes = [len(bc_pairs(TrajData.concat([load_trajdata(run / f"iter{i}" / "trajopt" / f"{n}.npz")
-                                               for i in its]), BCConfig())) for n in ("wnwwnw", "lnllnl")]
+                                               for i in its]), BCConfig()))
+                 + repeat * len(dagger_pairs(labelled[n], BCConfig())) for n in ("wnwwnw", "lnllnl")]
         return sum(k - int(k * 0.1) for k in sizes)
 
-    assert (bc_1["pairs"], bc_2["pairs"]) == (trained_pairs((1,)), trained_pairs((1, 2)))
+    assert (bc_1["pairs"], bc_2["pairs"]) == (trained_pairs((1,)), trained_pairs((1, 2), repeat=4))
     assert bc_2["pairs"] > 1.5 * bc_1["pairs"] and bc_2["bc_first_iteration"] == 1
     cloned = lambda i: json.loads((run / f"iter{i}" / "policy" / "manifest.json").read_text())  # noqa: E731
     assert cloned(1)["cloned_iterations"] == [1] and cloned(2)["cloned_iterations"] == [1, 2]
-    for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "bc_2", "eval_2", "final"):
+    for stage in ("trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "dagger_2", "bc_2", "eval_2", "final"):
         assert (run / "stages" / f"{stage}.json").exists(), stage
     assert json.loads((run / "stages" / "final.json").read_text())["finished"] > first_final["finished"]
 
@@ -206,7 +219,7 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert labels.states.shape[:2] == (2, 11) and labels.labelled.sum() >= 2
     assert np.abs(labels.labels[labels.labelled]).max() <= 1.0
     summary = json.loads((tmp_path / "dagger" / "summary.json").read_text())
-    assert summary["labels"] == sum(d["labels"] for d in summary["designs"]) > 0
+    assert summary["dagger_labels"] == sum(d["labels"] for d in summary["designs"]) > 0
     assert all(-10 < d["student_metric"] <= 1 for d in summary["designs"])
     assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--dagger", str(tmp_path / "dagger"),
                      "--dagger-repeat", "2", "--out", str(tmp_path / "dag_policy"), "--quiet"]) == 0
