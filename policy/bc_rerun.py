@@ -10,16 +10,16 @@ fresh or from the weights of ``--init`` (a policy checkpoint of the same
 sizes, as later MBRL iterations warm-start from the previous one).
 ``--hidden``, ``--internal``, ``--message`` and ``--lstm-hidden`` clone a
 policy of other widths (fresh; the manifest records them).
-``--dagger DIR`` (repeatable) adds the DAgger labels of ``python -m policy.dagger``
+The DAgger labels the loop made for those iterations (``[dagger]``) come along,
+as in the run's bc stage; ``--dagger DIR`` (repeatable) adds those of ``python -m policy.dagger``
 (``--dagger-repeat K``: each pair K times; the held-out pairs are drawn from the
 merged set, copies included).
 ``--iteration 1,2,3`` clones the runs of those iterations together (the
 paper clones only the latest; with a few hundred runs per iteration the
 students overfit it). Writes the checkpoint to ``--out`` and prints its
 metric on the training designs.
-The run directory itself is not changed. This is how the shipped policy was
-made (docs/policy_report.md): the fourth run's ``bc`` stage, capped at
-240 s, stopped at 1542 steps with a policy scoring -0.047.
+The run directory itself is not changed. The shipped policy was made this way
+(its command: docs/policy_report.md, "What ships").
 """
 
 from __future__ import annotations
