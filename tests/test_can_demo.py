@@ -26,7 +26,9 @@ With the policy shipped after it (runs/soft, iterations 2 to 6; soft ground cont
 `python bench/can_vs_sim.py 3 2` on the idle machine gave at most 0.033 m/s, 0.061 rad/s and 0.012 in
 the metric (sim metric 0.412), inside the tolerances with more margin than before. The policy shipped
 after that (the same runs, the cloning's learning rate annealed): at most 0.019 m/s, 0.022 rad/s and
-0.007 (sim metric 0.474).
+0.007 (sim metric 0.474). The one after that (three rounds of DAgger labels; sim metric 0.475), six CAN
+runs: at most 0.015 m/s in vx, 0.070 m/s in vy, 0.144 rad/s in wz and 0.066 in the metric, four of them
+about 0.06 off in the metric (one tick's offset carried on by its gait), so the margin is now 1.4-1.5x.
 """
 
 from __future__ import annotations
