@@ -18,7 +18,14 @@ import pytest
 from modules_hw.design import Design
 from policy.bc import bc_pairs
 from policy.mbrl import run_from_config
-from policy.mbrl_config import BCConfig, SimSection, TrainConfigError, config_to_dict, load_config
+from policy.mbrl_config import (
+    BCConfig,
+    DaggerConfig,
+    SimSection,
+    TrainConfigError,
+    config_to_dict,
+    load_config,
+)
 from policy.runtime import PolicyRunner
 from policy.trajdata import TrajData, load_trajdata
 from sim_backend.rollouts import load_rollouts
@@ -393,6 +400,9 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad.write_text("[collect]\ngait_per_joint = 1.5\n")
     with pytest.raises(TrainConfigError, match=r"\[collect\]: gait_per_joint must be a int, got 1\.5"):
         load_config(bad)
+    bad.write_text("[dagger]\nevery = 0\n")
+    with pytest.raises(TrainConfigError, match=r"\[dagger\]: runs_per_design must be 0 \(off\) or more and every"):
+        load_config(bad)
     bad.write_text("[model]\nnll_beta = 1.5\n")
     with pytest.raises(TrainConfigError, match=r"model\.nll_beta must lie in \[0, 1\], got 1\.5"):
         load_config(bad)
@@ -530,11 +540,15 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     soft8 = load_config(root / "cpu_soft8.toml")
     assert soft8 == replace(
         soft_config, iterations=8, bc=replace(soft_config.bc, data_iterations=6, steps=10000, max_seconds=0.0))
-    assert load_config(root / "cpu_soft9s.toml") == replace(
-        soft8, iterations=9, trajopt=replace(soft8.trajopt, start_states="student"))
+    soft9s = load_config(root / "cpu_soft9s.toml")
+    assert soft9s == replace(soft8, iterations=9, trajopt=replace(soft8.trajopt, start_states="student"))
+    assert load_config(root / "cpu_soft10d.toml") == replace(
+        soft9s, iterations=10, dagger=DaggerConfig(runs_per_design=24))
+    assert all(load_config(p).dagger == DaggerConfig() for p in root.glob("*.toml")
+               if p.name not in ("robot.example.toml", "cpu_soft10d.toml"))  # off everywhere else
     soft = [p.name for p in root.glob("*.toml")
             if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml", "cpu_soft8.toml",
-                              "cpu_soft9s.toml")
+                              "cpu_soft9s.toml", "cpu_soft10d.toml")
             and load_config(p).sim != SimSection()]
     assert not soft, soft
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
