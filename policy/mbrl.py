@@ -119,7 +119,7 @@ class Loop:
         for i in range(1, self.cfg.iterations + 1):
             self.run.run_stage(f"model_{i}", lambda i=i: self.model(i))  # type: ignore[misc]
             self.run.run_stage(f"trajopt_{i}", lambda i=i: self.trajopt(i))  # type: ignore[misc]
-            if i > 1 and self.cfg.dagger.runs_per_design > 0:
+            if self.runs_dagger(i):
                 self.run.run_stage(f"dagger_{i}", lambda i=i: self.dagger(i))  # type: ignore[misc]
             self.run.run_stage(f"bc_{i}", lambda i=i: self.bc(i))  # type: ignore[misc]
             self.run.run_stage(f"eval_{i}", lambda i=i: self.evaluate(i))  # type: ignore[misc]
@@ -205,6 +205,12 @@ class Loop:
         starts = np.full((t.runs_per_design, picked.shape[-1]), np.nan)
         starts[:n_re] = picked
         return starts
+
+    def runs_dagger(self, i: int) -> bool:
+        """Whether iteration ``i`` has a ``dagger`` stage: DAgger is on, ``i`` > 1, and its cloning has not run
+        yet (an extension that turns DAgger on relabels from its first new cloning on, not the finished ones)."""
+        return (i > 1 and self.cfg.dagger.runs_per_design > 0
+                and (self.run.done(f"dagger_{i}") or not self.run.done(f"bc_{i}")))
 
     def dagger(self, i: int) -> dict[str, Any]:
         """The previous iteration's student drives, the teacher on model ``i`` labels (:mod:`policy.dagger`)."""

@@ -380,6 +380,21 @@ def test_student_starts_drive_the_previous_iterations_policy(tmp_path: Path) -> 
     np.testing.assert_array_equal(starts[:2], expected)
 
 
+def test_dagger_turned_on_by_an_extension_relabels_only_iterations_not_cloned_yet(tmp_path: Path) -> None:
+    from policy.mbrl import Loop
+    from policy.rundir import RunDir
+
+    config = tmp_path / "tiny.toml"
+    config.write_text(TINY + "\n[dagger]\nruns_per_design = 2\n")
+    run = RunDir(tmp_path / "run")
+    for stage in ("model_2", "trajopt_2", "bc_2", "eval_2", "model_3", "trajopt_3"):
+        run.run_stage(stage, dict)  # iteration 2 finished without DAgger, iteration 3 before its cloning
+    cfg = load_config(config)
+    assert [Loop(cfg, run, progress=False).runs_dagger(i) for i in (1, 2, 3, 4)] == [False, False, True, True]
+    off = Loop(replace(cfg, dagger=DaggerConfig()), run, progress=False)
+    assert not any(off.runs_dagger(i) for i in (1, 2, 3, 4))
+
+
 def test_config_errors_name_the_problem(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[model]\nhiden = 3\n")
