@@ -36,6 +36,7 @@ import json
 import multiprocessing
 import sys
 import time
+import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -189,8 +190,12 @@ def save_dagger(data: DaggerData, path: Path) -> Path:
 
 
 def load_dagger(path: Path) -> DaggerData:
-    """Read one design's file; a file of another format or version is refused by name."""
-    with np.load(Path(path), allow_pickle=False) as z:
+    """Read one design's file; a file of another format or version, or a damaged one, is refused by name."""
+    try:
+        z = np.load(Path(path), allow_pickle=False)
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{path}: not a readable DAgger label file ({exc})") from None
+    with z:
         try:
             meta = json.loads(str(z["meta"]))
         except (KeyError, ValueError):

@@ -117,6 +117,9 @@ def test_files_round_trip_and_other_files_are_refused_by_name(car_runs, tmp_path
     save_trajdata(traj, tmp_path / "mpc" / "wnwwnw.npz")
     with pytest.raises(ValueError, match="not a DAgger label file of format robotd-dagger"):
         load_dagger(tmp_path / "mpc" / "wnwwnw.npz")
+    (tmp_path / "cut.npz").write_bytes((tmp_path / "wnwwnw.npz").read_bytes()[:200])  # a file cut short
+    with pytest.raises(ValueError, match="cut.npz: not a readable DAgger label file"):
+        load_dagger(tmp_path / "cut.npz")
     with pytest.raises(FileNotFoundError, match="no DAgger labels for lnllnl"):
         load_dagger_dir(tmp_path, ["wnwwnw", "lnllnl"])
 
