@@ -337,12 +337,10 @@ def main(argv: list[str] | None = None) -> int:
     model = args.run / f"iter{args.model_iteration}" / "model"
     if not (model / "manifest.json").exists():
         ap.error(f"{model}: no model checkpoint (has iteration {args.model_iteration} run its model stage?)")
-    t = cfg.trajopt
     names = args.designs.split(",") if args.designs else list(cfg.designs)
-    steps = args.steps or t.replans * t.execute
-    workers = default_workers(args.workers if args.workers is not None else t.workers)
+    workers = default_workers(args.workers if args.workers is not None else cfg.trajopt.workers)
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
-                       args.out, args.every, workers, steps, args.iterations)
+                       args.out, args.every, workers, args.steps, args.iterations)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
@@ -352,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
               f"|student - teacher| by quarter {' '.join(f'{v:.3f}' for v in o['disagreement_by_quarter'])}, "
               f"label {o['seconds_label']:.0f} s", file=sys.stderr)
     summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
-               "runs": args.runs, "steps": steps, "every": args.every, "iterations": tasks[0].iterations,
+               "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
                "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
