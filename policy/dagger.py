@@ -116,18 +116,22 @@ def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, s
 
 def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, goal_velocities: np.ndarray,
                  plan: Any, seed_fn: Any, iterations: int, every: int, horizon: int,
-                 limits: GoalLimits = DEFAULT_LIMITS, chunk: int = 512) -> np.ndarray:
-    """The teacher's labels ``[N, T, A]`` at every ``every``-th upright state from step 1 on (NaN elsewhere).
+                 limits: GoalLimits = DEFAULT_LIMITS, chunk: int = 512, zero_seeds: bool = False,
+                 ) -> tuple[np.ndarray, int]:
+    """The teacher's labels ``[N, T, A]`` at every ``every``-th upright state from step 1 on (NaN elsewhere),
+    and how many labels came from the zero-seeded plan.
 
     ``plan``/``seed_fn``: as :data:`policy.mpc.PlanFn`/:data:`policy.mpc.SeedFn`; the states are planned in
-    batches of at most ``chunk``.
+    batches of at most ``chunk``. With ``zero_seeds`` every state is planned from zero seeds as well and
+    the plan of lower cost on the model gives the label.
     """
     n, steps, a = actions.shape
     labels = np.full((n, steps, a), np.nan)
     ts = np.arange(1, steps, every)
     pick = [(b, t) for b in range(n) for t in ts if upright[b, t - 1]]
     if not pick:
-        return labels
+        return labels, 0
+    zero_wins = 0
     goals = torch.as_tensor(velocity_to_displacement(np.asarray(goal_velocities, float), limits), dtype=torch.float32)
     for lo in range(0, len(pick), chunk):
         part = pick[lo:lo + chunk]
@@ -137,9 +141,16 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
         g = goals[bs]
         seeds = seed_fn(x0, g).clamp(-1, 1) if seed_fn is not None else torch.zeros(horizon, len(part), a)
         u_prev = torch.as_tensor(actions[bs, tt - 1], dtype=torch.float32)
-        controls, _ = plan(x0, g, seeds, u_prev, iterations, torch.as_tensor(tt * limits.dt, dtype=torch.float32))
-        labels[bs, tt] = controls[0].detach().clamp(-1, 1).double().numpy()
-    return labels
+        t0 = torch.as_tensor(tt * limits.dt, dtype=torch.float32)
+        controls, cost = plan(x0, g, seeds, u_prev, iterations, t0)
+        first = controls[0].detach()
+        if zero_seeds:
+            controls0, cost0 = plan(x0, g, torch.zeros_like(seeds), u_prev, iterations, t0)
+            better = (cost0 < cost).detach()
+            first = torch.where(better[:, None], controls0[0].detach(), first)
+            zero_wins += int(better.sum())
+        labels[bs, tt] = first.clamp(-1, 1).double().numpy()
+    return labels, zero_wins
 
 
 def dagger_pairs(data: DaggerData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS) -> Any:
@@ -235,17 +246,19 @@ class DaggerTask:
     gait_amplitude: float
     sim: Any
     threads: int | None
+    zero_seeds: bool = False
 
 
 def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, model: Path, policy: Path, out: Path,
-               every: int, workers: int, steps: int | None = None, iterations: int | None = None) -> list[DaggerTask]:
+               every: int, workers: int, steps: int | None = None, iterations: int | None = None,
+               zero_seeds: bool = False) -> list[DaggerTask]:
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
-    ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length)
-    and ``iterations`` (default: ``trajopt.iters_first``)."""
+    ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
+    ``iterations`` (default: ``trajopt.iters_first``) and ``zero_seeds`` (:func:`label_states`)."""
     t = cfg.trajopt
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
-                       t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads)
+                       t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds)
             for n in names]
 
 
@@ -262,12 +275,14 @@ def label_designs(tasks: list[DaggerTask], workers: int, progress: bool = True) 
 
 
 def summarise(outs: list[dict[str, Any]]) -> dict[str, float]:
-    """Set figures of :func:`label_designs`' results: labels, the student's metric, |student - teacher| by quarter."""
+    """Set figures of :func:`label_designs`' results: labels (and how many came from zero seeds), the student's
+    metric, |student - teacher| by quarter."""
     metrics = [o["student_metric"] for o in outs if o["student_metric"] is not None]
     quarters = [_mean_finite(col) for col in np.array([o["disagreement_by_quarter"] for o in outs], float).T]
     return {"dagger_labels": sum(o["labels"] for o in outs),
             "dagger_student_metric": float(np.mean(metrics)) if metrics else float("nan"),
             "dagger_flipped": sum(o["flipped"] for o in outs),
+            "dagger_zero_seed_labels": sum(o.get("zero_seed_labels", 0) for o in outs),
             **{f"dagger_disagreement_q{k + 1}": float(v) for k, v in enumerate(quarters)}}
 
 
@@ -294,16 +309,17 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     model.requires_grad_(False)
     policy, _ = load_checkpoint(task.policy, kind="policy")
     tic = time.perf_counter()
-    labels = label_states(states, actions, upright, task.goals,
-                          ddp_planner(model, design, task.horizon, DEFAULT_LIMITS.dt, task.gait_amplitude),
-                          policy_seeder(policy, model, design, task.horizon), task.iterations, task.every,
-                          task.horizon)
+    labels, zero_wins = label_states(states, actions, upright, task.goals,
+                                     ddp_planner(model, design, task.horizon, DEFAULT_LIMITS.dt, task.gait_amplitude),
+                                     policy_seeder(policy, model, design, task.horizon), task.iterations, task.every,
+                                     task.horizon, zero_seeds=task.zero_seeds)
     data = DaggerData(design, states, actions, labels, upright, task.goals)
     save_dagger(data, task.out)
     gap = data.disagreement()
     quarter = np.array_split(np.arange(task.steps), 4)
     return {
-        "design": task.design, "labels": int(data.labelled.sum()), "seconds_drive": drive,
+        "design": task.design, "labels": int(data.labelled.sum()), "zero_seed_labels": zero_wins,
+        "seconds_drive": drive,
         "seconds_label": time.perf_counter() - tic,
         "student_metric": (float(np.mean([velocity_matching(states[b, :, :12], task.goals[b], DEFAULT_LIMITS.dt)
                                           for b in range(len(task.goals))]))
@@ -326,6 +342,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="steps per run (default: the run's MPC run length)")
     ap.add_argument("--every", type=int, default=2, help="label every k-th state (default 2)")
     ap.add_argument("--iterations", type=int, default=None, help="DDP iterations per label (default: iters_first)")
+    ap.add_argument("--zero-seeds", action="store_true",
+                    help="also plan every label from zero seeds and keep the plan of lower cost on the model")
     ap.add_argument("--designs", default=None, help="comma list (default: the run's training designs)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the goals")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the run's trajopt workers)")
@@ -340,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     names = args.designs.split(",") if args.designs else list(cfg.designs)
     workers = default_workers(args.workers if args.workers is not None else cfg.trajopt.workers)
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
-                       args.out, args.every, workers, args.steps, args.iterations)
+                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
@@ -351,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
               f"label {o['seconds_label']:.0f} s", file=sys.stderr)
     summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
                "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
-               "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
+               "zero_seeds": args.zero_seeds, "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps({k: v for k, v in summary.items() if k.startswith("dagger_") or k == "seconds"}))

@@ -295,6 +295,9 @@ class DaggerConfig:
     """Label every k-th state of a run (each label is one box-DDP plan of ``trajopt.iters_first`` iterations)."""
     repeat: int = 4
     """Each label is cloned this many times (oversampled beside the MPC runs' pairs)."""
+    zero_seeds: bool = False
+    """Also plan every label from zero seeds and keep whichever plan costs less on the model (twice the
+    DDP work): the student's rollout alone can hold a plan in the student's local optimum."""
 
     def __post_init__(self) -> None:
         if self.runs_per_design < 0 or self.every < 1 or self.repeat < 1:

@@ -62,8 +62,9 @@ def test_labels_are_the_first_planned_action_from_every_kth_upright_state(car_ru
     def seed_fn(x0, g):  # type: ignore[no-untyped-def]
         return torch.zeros(5, len(x0), a)
 
-    labels = label_states(states, actions, upright, goals, plan, seed_fn, iterations=3, every=3, horizon=5,
-                          chunk=4)
+    labels, zero_wins = label_states(states, actions, upright, goals, plan, seed_fn, iterations=3, every=3,
+                                     horizon=5, chunk=4)
+    assert zero_wins == 0
     labelled = np.isfinite(labels).all(-1)
     expect = np.zeros_like(labelled)
     expect[0, [1, 4, 7]] = True
@@ -78,6 +79,34 @@ def test_labels_are_the_first_planned_action_from_every_kth_upright_state(car_ru
     g = torch.cat([c["g"] for c in calls]).numpy()
     np.testing.assert_allclose(g, velocity_to_displacement(goals, DEFAULT_LIMITS)[[0, 0, 0, 1, 1]], rtol=1e-6)
     assert all(int(c["iterations"]) == 3 for c in calls)
+
+
+def test_zero_seeds_plan_every_state_twice_and_keep_the_cheaper_plan(car_runs) -> None:  # type: ignore[no-untyped-def]
+    states, actions, upright, goals = car_runs
+    a = CAR.num_joints
+    seeds_seen: list[float] = []
+
+    def plan(x0, g, seeds, u_prev, iterations, t0):  # type: ignore[no-untyped-def]
+        seeds_seen.append(float(seeds.abs().max()))
+        from_zeros = float(seeds.abs().max()) == 0.0
+        # a zero-seeded plan is cheaper on states whose first entry is above the threshold, dearer elsewhere
+        cost = torch.where(x0[:, 0] > threshold, 0.0, 1.0) if from_zeros else torch.full((len(x0),), 0.5)
+        return seeds.clone(), cost
+
+    def seed_fn(x0, g):  # type: ignore[no-untyped-def]
+        return torch.full((5, len(x0), a), 0.7)
+
+    picked = states[:, 1:8:2, 0]
+    threshold = float(np.median(picked))
+    labels, zero_wins = label_states(states, actions, upright, goals, plan, seed_fn, iterations=3, every=2,
+                                     horizon=5, zero_seeds=True)
+    assert seeds_seen == pytest.approx([0.7, 0.0])  # each batch planned from the student's seeds, then from zeros
+    labelled = np.isfinite(labels).all(-1)
+    first = states[:, :-1, 0]  # the state each label was planned from
+    expect_zero = labelled & (first > threshold)
+    np.testing.assert_allclose(labels[expect_zero], 0.0)
+    np.testing.assert_allclose(labels[labelled & ~expect_zero], 0.7, rtol=1e-6)
+    assert zero_wins == int(expect_zero.sum()) > 0 and zero_wins < int(labelled.sum())
 
 
 def _data(car_runs, every: int = 2) -> DaggerData:  # type: ignore[no-untyped-def]

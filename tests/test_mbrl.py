@@ -221,13 +221,15 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     from policy.dagger import main as dagger
 
     assert dagger(["--run", str(run), "--model-iteration", "2", "--policy", str(run / "policy"), "--runs", "2",
-                   "--steps", "10", "--every", "3", "--workers", "1", "--out", str(tmp_path / "dagger")]) == 0
+                   "--steps", "10", "--every", "3", "--workers", "1", "--zero-seeds", "--out",
+                   str(tmp_path / "dagger")]) == 0
     labels = load_dagger(tmp_path / "dagger" / "lnllnl.npz")
     assert labels.states.shape[:2] == (2, 11) and labels.labelled.sum() >= 2
     assert np.abs(labels.labels[labels.labelled]).max() <= 1.0
     summary = json.loads((tmp_path / "dagger" / "summary.json").read_text())
     assert summary["dagger_labels"] == sum(d["labels"] for d in summary["designs"]) > 0
     assert all(-10 < d["student_metric"] <= 1 for d in summary["designs"])
+    assert summary["zero_seeds"] and 0 <= summary["dagger_zero_seed_labels"] <= summary["dagger_labels"]
     assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--dagger", str(tmp_path / "dagger"),
                      "--dagger-repeat", "2", "--out", str(tmp_path / "dag_policy"), "--quiet"]) == 0
     assert "with the DAgger labels of" in json.loads((tmp_path / "dag_policy" / "manifest.json").read_text())["note"]
@@ -414,6 +416,9 @@ def test_config_errors_name_the_problem(tmp_path: Path) -> None:
         load_config(bad)
     bad.write_text("[collect]\ngait_per_joint = 1.5\n")
     with pytest.raises(TrainConfigError, match=r"\[collect\]: gait_per_joint must be a int, got 1\.5"):
+        load_config(bad)
+    bad.write_text("[dagger]\nzero_seeds = 1\n")
+    with pytest.raises(TrainConfigError, match=r"\[dagger\]: zero_seeds must be a bool, got 1"):
         load_config(bad)
     bad.write_text("[dagger]\nevery = 0\n")
     with pytest.raises(TrainConfigError, match=r"\[dagger\]: runs_per_design must be 0 \(off\) or more and every"):
