@@ -28,7 +28,9 @@ the metric (sim metric 0.412), inside the tolerances with more margin than befor
 after that (the same runs, the cloning's learning rate annealed): at most 0.019 m/s, 0.022 rad/s and
 0.007 (sim metric 0.474). The one after that (three rounds of DAgger labels; sim metric 0.475), six CAN
 runs: at most 0.015 m/s in vx, 0.070 m/s in vy, 0.144 rad/s in wz and 0.066 in the metric, four of them
-about 0.06 off in the metric (one tick's offset carried on by its gait), so the margin is now 1.4-1.5x.
+about 0.06 off in the metric (one tick's offset carried on by its gait), so the margin was 1.4-1.5x.
+The one shipped now (four rounds; sim metric 0.503), six CAN runs: at most 0.062 m/s, 0.071 rad/s and
+0.036 in the metric, about 3x margin (docs/benchmarks.md).
 """
 
 from __future__ import annotations
