@@ -144,7 +144,7 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
         t0 = torch.as_tensor(tt * limits.dt, dtype=torch.float32)
         controls, cost = plan(x0, g, seeds, u_prev, iterations, t0)
         first = controls[0].detach()
-        if zero_seeds:
+        if zero_seeds and seed_fn is not None:  # without a seeder the first plan was from zeros already
             controls0, cost0 = plan(x0, g, torch.zeros_like(seeds), u_prev, iterations, t0)
             better = (cost0 < cost).detach()
             first = torch.where(better[:, None], controls0[0].detach(), first)

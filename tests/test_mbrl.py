@@ -397,41 +397,31 @@ def test_dagger_turned_on_by_an_extension_relabels_only_iterations_not_cloned_ye
     assert not any(off.runs_dagger(i) for i in (1, 2, 3, 4))
 
 
-def test_config_errors_name_the_problem(tmp_path: Path) -> None:
+BAD_CONFIGS = [
+    ("[model]\nhiden = 3\n", "unknown key.*hiden"),
+    ("designs = 'llllxl'\n", "llllxl"),
+    ("[bc]\nsteps = 'many'\n", "steps must be a int"),
+    ("[collect]\nknot_every = [10, 0]\n", "knot_every"),
+    ("[collect]\nperiodic_per_joint = -1\n", r"collect\.periodic_per_joint must be an integer >= 0, got -1"),
+    ("[collect]\ngait_per_joint = 1.5\n", r"\[collect\]: gait_per_joint must be a int, got 1\.5"),
+    ("[dagger]\nzero_seeds = 1\n", r"\[dagger\]: zero_seeds must be a bool, got 1"),
+    ("[dagger]\nevery = 0\n", r"\[dagger\]: runs_per_design must be 0 \(off\) or more and every"),
+    ("[model]\nnll_beta = 1.5\n", r"model\.nll_beta must lie in \[0, 1\], got 1\.5"),
+    ("[bc]\ndata_iterations = -2\n", r"bc\.data_iterations must be 0 \(all\) or more, got -2"),
+    ("[trajopt]\nstart_states = 'policy'\n", r"trajopt\.start_states must be one of mpc, student, got 'policy'"),
+]
+"""A config text and the error it must raise (a regular expression)."""
+
+
+@pytest.mark.parametrize(("text", "error"), BAD_CONFIGS)
+def test_config_errors_name_the_problem(tmp_path: Path, text: str, error: str) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text("[model]\nhiden = 3\n")
-    with pytest.raises(TrainConfigError, match="unknown key.*hiden"):
+    bad.write_text(text)
+    with pytest.raises(TrainConfigError, match=error):
         load_config(bad)
-    bad.write_text("designs = 'llllxl'\n")
-    with pytest.raises(TrainConfigError, match="llllxl"):
-        load_config(bad)
-    bad.write_text("[bc]\nsteps = 'many'\n")
-    with pytest.raises(TrainConfigError, match="steps must be a int"):
-        load_config(bad)
-    bad.write_text("[collect]\nknot_every = [10, 0]\n")
-    with pytest.raises(TrainConfigError, match="knot_every"):
-        load_config(bad)
-    bad.write_text("[collect]\nperiodic_per_joint = -1\n")
-    with pytest.raises(TrainConfigError, match=r"collect\.periodic_per_joint must be an integer >= 0, got -1"):
-        load_config(bad)
-    bad.write_text("[collect]\ngait_per_joint = 1.5\n")
-    with pytest.raises(TrainConfigError, match=r"\[collect\]: gait_per_joint must be a int, got 1\.5"):
-        load_config(bad)
-    bad.write_text("[dagger]\nzero_seeds = 1\n")
-    with pytest.raises(TrainConfigError, match=r"\[dagger\]: zero_seeds must be a bool, got 1"):
-        load_config(bad)
-    bad.write_text("[dagger]\nevery = 0\n")
-    with pytest.raises(TrainConfigError, match=r"\[dagger\]: runs_per_design must be 0 \(off\) or more and every"):
-        load_config(bad)
-    bad.write_text("[model]\nnll_beta = 1.5\n")
-    with pytest.raises(TrainConfigError, match=r"model\.nll_beta must lie in \[0, 1\], got 1\.5"):
-        load_config(bad)
-    bad.write_text("[bc]\ndata_iterations = -2\n")
-    with pytest.raises(TrainConfigError, match=r"bc\.data_iterations must be 0 \(all\) or more, got -2"):
-        load_config(bad)
-    bad.write_text("[trajopt]\nstart_states = 'policy'\n")
-    with pytest.raises(TrainConfigError, match=r"trajopt\.start_states must be one of mpc, student, got 'policy'"):
-        load_config(bad)
+
+
+def test_a_missing_config_is_refused_and_a_scalar_knot_every_accepted(tmp_path: Path) -> None:
     with pytest.raises(TrainConfigError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
     good = tmp_path / "good.toml"
