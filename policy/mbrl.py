@@ -10,8 +10,8 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
    ``trajopt_i`` MPC with box-DDP on the model, executed in PyBullet
                  (seeds zeros in iteration 1, then the policy on the model;
                  starts from rest, then partly resampled earlier states);
-   ``dagger_i``  (``[dagger] runs_per_design`` > 0, i > 1; not in the paper)
-                 the previous policy drives every design in PyBullet and
+   ``dagger_i``  (``[dagger] runs_per_design`` > 0, i > 1 or an ``init_policy``;
+                 not in the paper) the previous policy drives every design in PyBullet and
                  the MPC teacher on model i labels the states it reaches
                  (:mod:`policy.dagger`);
    ``bc_i``      behaviour cloning of the GNN policy on iteration i's data
@@ -20,6 +20,12 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
 3. ``final``: the best iteration's policy (by its mean metric on the
    per-iteration designs) evaluated on ``eval.final_designs`` and exported
    with its results to ``RUN/policy``.
+
+A config's ``init_policy`` (a trained policy checkpoint, e.g. the shipped
+one) stands for iteration 0's policy: iteration 1 is then seeded, started,
+relabelled and warm-started from it as later iterations are from their
+predecessor, and ``collect.policy_runs_per_design`` adds its own runs to the
+model's data (:mod:`policy.policy_runs`).
 
 An interrupted run started again with the same config resumes at the first
 unfinished stage; a config that differs only in more ``iterations`` extends
@@ -35,7 +41,7 @@ import multiprocessing
 import sys
 from collections.abc import Iterable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +51,7 @@ import torch
 from modules_hw.catalog import DEFAULT_CATALOG
 from modules_hw.design import Design, design_set
 from policy import eval_report
-from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
+from policy.checkpoint import CheckpointError, load_checkpoint, make_manifest, read_manifest, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs, velocity_matching
 from policy.gnn import ModularGNN
 from policy.goals import DEFAULT_LIMITS, sample_goal_velocities
@@ -58,6 +64,7 @@ from policy.mbrl_config import (
     dump_toml,
     load_config,
     resolve_toml,
+    with_absolute_paths,
 )
 from policy.mbrl_model import fit_model
 from policy.policy_net import build_policy
@@ -68,7 +75,7 @@ from sim_backend.env import SimConfig
 from sim_backend.gaits import has_legs
 
 __all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "RESUME_MAY_CHANGE", "finalise",
-           "CheckpointPolicy"]
+           "CheckpointPolicy", "check_init_policy"]
 
 
 class CheckpointPolicy:
@@ -109,6 +116,13 @@ class Loop:
     def traj_path(self, i: int, name: str) -> Path:
         return self.it_dir(i) / "trajopt" / f"{name}.npz"
 
+    def previous_policy(self, i: int) -> Path | None:
+        """The policy iteration ``i`` goes on from: iteration ``i - 1``'s, for iteration 1 the config's
+        ``init_policy`` (None when it has none: the paper's start from nothing)."""
+        if i > 1:
+            return self.policy_path(i - 1)
+        return Path(self.cfg.init_policy) if self.cfg.init_policy else None
+
     def dagger_path(self, i: int) -> Path:
         return self.it_dir(i) / "dagger"
 
@@ -135,25 +149,34 @@ class Loop:
         files += self._extra()
         joints = {d: Design.from_name(d).num_joints for d in self.names}
         n = sum(c.rollouts_per_joint * j for j in joints.values())
-        n += sum(k * joints[d] for _, _, names, k in self._extra_dirs() for d in names)
+        n += sum(k * (1 if f == "policy" else joints[d]) for f, _, names, k in self._extra_dirs() for d in names)
         return {"files": len(files), "rollouts": n, "steps": n * c.steps}
 
     def _extra_dirs(self) -> list[tuple[str, Path, list[str], int]]:
         """(family, directory, designs, rollouts per joint) of the extra action families the config asks for."""
         c = self.cfg.collect
         legged = [d for d in self.names if has_legs(Design.from_name(d))]
-        wanted = (("periodic", self.names, c.periodic_per_joint), ("gait", legged, c.gait_per_joint))
+        wanted = (("periodic", self.names, c.periodic_per_joint), ("gait", legged, c.gait_per_joint),
+                  ("policy", self.names, c.policy_runs_per_design))
         return [(f, self.run.path / "data" / f, names, k) for f, names, k in wanted if k and names]
 
     def _extra(self) -> list[Path]:
-        """Collect the extra rollouts (``collect.periodic_per_joint``, ``gait_per_joint``) that ``data/`` lacks."""
+        """Collect the extra rollouts (``collect.periodic_per_joint``, ``gait_per_joint``,
+        ``policy_runs_per_design``) that ``data/`` lacks."""
+        from policy.policy_runs import collect_policy_runs
         from sim_backend.rollouts import collect
 
         c = self.cfg.collect
-        return [path for family, out, names, k in self._extra_dirs()
-                for path in collect(names, k, out, workers=default_workers(c.workers), seed=self.cfg.seed,
-                                    T=c.steps, show_progress=self.progress, actions=family,
-                                    sim=self.cfg.sim.world())]
+        workers, world = default_workers(c.workers), self.cfg.sim.world()
+        files = []
+        for family, out, names, k in self._extra_dirs():
+            if family == "policy":
+                files += collect_policy_runs(Path(self.cfg.init_policy), names, k, out, c.steps, c.policy_noise,
+                                             self.cfg.seed, world, workers, self.progress)
+            else:
+                files += collect(names, k, out, workers=workers, seed=self.cfg.seed, T=c.steps,
+                                 show_progress=self.progress, actions=family, sim=world)
+        return files
 
     def model(self, i: int) -> dict[str, Any]:
         self._extra()  # a no-op once collected; an extension that adds them collects them here
@@ -170,7 +193,7 @@ class Loop:
         for n in self.names:
             goals = sample_goal_velocities(rng, t.runs_per_design, stratified=t.stratified_goals)
             tasks.append(_TrajTask(n, goals, self._starts(i, n, rng, goals), int(rng.integers(2**31)), t,
-                                   self.model_path(i), self.policy_path(i - 1) if i > 1 else None,
+                                   self.model_path(i), self.previous_policy(i),
                                    self.traj_path(i, n), self.cfg.sim.world()))
         workers = default_workers(t.workers)
         if workers <= 1:
@@ -191,12 +214,14 @@ class Loop:
         from policy.mpc import resample_starts, student_starts
 
         t = self.cfg.trajopt
-        n_re = int(round(t.resample_fraction * t.runs_per_design)) if i > 1 else 0
+        student = self.previous_policy(i) if t.start_states == "student" else None
+        # the MPC's own earlier states exist from iteration 2 on, a student from iteration 1 with an init_policy
+        n_re = int(round(t.resample_fraction * t.runs_per_design)) if i > 1 or student else 0
         if n_re == 0:
             return None
-        if t.start_states == "student":
+        if student is not None:
             design = Design.from_name(name)
-            drive = CheckpointPolicy(self.policy_path(i - 1))(design)
+            drive = CheckpointPolicy(student)(design)
             picked = student_starts(design, drive, goals[:n_re], t.replans * t.execute, rng, t.start_joint_noise,
                                     sim=self.cfg.sim.world())
         else:
@@ -207,19 +232,23 @@ class Loop:
         return starts
 
     def runs_dagger(self, i: int) -> bool:
-        """Whether iteration ``i`` has a ``dagger`` stage: DAgger is on, ``i`` > 1, and its cloning has not run
-        yet (an extension that turns DAgger on relabels from its first new cloning on, not the finished ones)."""
-        return (i > 1 and self.cfg.dagger.runs_per_design > 0
+        """Whether iteration ``i`` has a ``dagger`` stage: DAgger is on, there is a student (``i`` > 1 or an
+        ``init_policy``), and its cloning has not run yet (an extension that turns DAgger on relabels from its
+        first new cloning on, not the finished ones)."""
+        return (self.previous_policy(i) is not None and self.cfg.dagger.runs_per_design > 0
                 and (self.run.done(f"dagger_{i}") or not self.run.done(f"bc_{i}")))
 
     def dagger(self, i: int) -> dict[str, Any]:
-        """The previous iteration's student drives, the teacher on model ``i`` labels (:mod:`policy.dagger`)."""
+        """The previous iteration's student (for iteration 1 the ``init_policy``) drives, the teacher on model
+        ``i`` labels (:mod:`policy.dagger`)."""
         from policy.dagger import label_designs, make_tasks, summarise
 
         d = self.cfg.dagger
+        student = self.previous_policy(i)
+        assert student is not None, "runs_dagger(i) holds only with a student"
         workers = default_workers(self.cfg.trajopt.workers)
         tasks = make_tasks(self.cfg, self.names, np.random.default_rng([self.cfg.seed, i, 20111]),
-                           d.runs_per_design, self.model_path(i), self.policy_path(i - 1), self.dagger_path(i),
+                           d.runs_per_design, self.model_path(i), student, self.dagger_path(i),
                            d.every, workers, zero_seeds=d.zero_seeds)
         self.dagger_path(i).mkdir(parents=True, exist_ok=True)
         outs = label_designs(tasks, workers, self.progress)
@@ -231,9 +260,10 @@ class Loop:
         its = self.cloned_iterations(i)
         data = self.cloning_pairs(its)
         torch.manual_seed(self.cfg.seed + i)
+        start = self.previous_policy(i)
         net: ModularGNN = (
-            load_checkpoint(self.policy_path(i - 1), kind="policy")[0].train()  # type: ignore[assignment]
-            if i > 1 else build_policy(DEFAULT_CATALOG, self.cfg.bc.gnn())
+            load_checkpoint(start, kind="policy")[0].train()  # type: ignore[assignment]
+            if start is not None else build_policy(DEFAULT_CATALOG, self.cfg.bc.gnn())
         )
         result = train_bc(net, data, self.cfg.bc, seed=self.cfg.seed + i, progress=self.progress)
         save_checkpoint(self.policy_path(i), net, self.policy_manifest(i, cloned_iterations=its))
@@ -369,11 +399,32 @@ def finalise(run_dir: Path, cfg: MBRLConfig, progress: bool = True, designs: str
 def resolved_config_text(config_path: Path) -> str:
     """``config_path`` as one self-contained TOML file, its ``base`` chain merged in (``RUN/config.toml``)."""
     data, chain = resolve_toml(config_path)
-    if len(chain) == 1:
+    absolute = with_absolute_paths(data, chain, str(config_path))
+    if len(chain) == 1 and absolute == data:
         return Path(config_path).read_text()  # kept as written, comments included
-    header = (f"{config_path}, resolved: its settings merged over those of "
-              f"{' <- '.join(str(c) for c in chain[1:])}.\nKeys: policy/mbrl_config.py.")
-    return dump_toml(data, header)
+    done = [f"its settings merged over those of {' <- '.join(str(c) for c in chain[1:])}"] if len(chain) > 1 else []
+    done += ["its init_policy as an absolute path"] if absolute != data else []
+    return dump_toml(absolute, f"{config_path}, resolved: {'; '.join(done)}.\nKeys: policy/mbrl_config.py.")
+
+
+def check_init_policy(cfg: MBRLConfig) -> None:
+    """Raise TrainConfigError when the config's ``init_policy`` cannot start its run: not a GNN policy
+    checkpoint, or widths other than ``[bc]``'s (iteration 1's cloning is warm-started from it)."""
+    if not cfg.init_policy:
+        return
+    try:
+        manifest = read_manifest(cfg.init_policy, kind="policy")
+    except CheckpointError as exc:
+        raise TrainConfigError(f"init_policy: {exc}") from None
+    if manifest.get("arch") != "gnn":
+        raise TrainConfigError(f"init_policy {cfg.init_policy}: a {manifest.get('arch')!r} policy; a run clones "
+                               "GNN policies")
+    want = asdict(cfg.bc.gnn())
+    stored = manifest.get("config", {})
+    differ = [f"{k} {stored.get(k)!r} (config {v!r})" for k, v in want.items() if stored.get(k) != v]
+    if differ:
+        raise TrainConfigError(f"init_policy {cfg.init_policy}: its widths differ from [bc]'s: {', '.join(differ)}; "
+                               "iteration 1's cloning is warm-started from it, so they must be the same")
 
 
 def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None) -> int:
@@ -382,6 +433,7 @@ def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None
     ``threads`` (``--threads``) overrides the config's ``threads`` for this invocation.
     """
     cfg = load_config(config_path)
+    check_init_policy(cfg)
     if threads is not None:
         if threads < 1:
             raise TrainConfigError(f"--threads must be at least 1, got {threads}")

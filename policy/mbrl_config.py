@@ -45,6 +45,7 @@ __all__ = [
     "MBRLConfig",
     "load_config",
     "resolve_toml",
+    "with_absolute_paths",
     "dump_toml",
     "config_to_dict",
     "sim_of_manifest",
@@ -108,9 +109,18 @@ class CollectConfig:
     gait_per_joint: int = 0
     """Extra rollouts per joint of random scripted gaits (``sim_backend.gaits``; not the paper's: 0, off) on
     the designs with legs, in ``RUN/data/gait``; used like the periodic ones."""
+    policy_runs_per_design: int = 0
+    """Extra runs per design driven by the run's ``init_policy`` toward goals from the training distribution,
+    with exploration noise (:mod:`policy.policy_runs`; not the paper's: 0, off), in ``RUN/data/policy``;
+    model fits train on them like the periodic ones. Needs ``init_policy``."""
+    policy_noise: float = 0.3
+    """Largest exploration noise std on the policy runs' actions (u in [-1, 1]); runs cycle through 0, 1/3,
+    2/3 and 1 times it."""
 
     def __post_init__(self) -> None:
-        for key in ("periodic_per_joint", "gait_per_joint"):
+        if not self.policy_noise >= 0:
+            raise TrainConfigError(f"collect.policy_noise must be >= 0, got {self.policy_noise!r}")
+        for key in ("periodic_per_joint", "gait_per_joint", "policy_runs_per_design"):
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise TrainConfigError(f"collect.{key} must be an integer >= 0, got {value!r}")
@@ -331,6 +341,13 @@ class MBRLConfig:
     """Seed of every random choice in the run."""
     threads: int = 2
     """torch threads in the main process."""
+    init_policy: str = ""
+    """A policy checkpoint the run starts from (not in the paper; empty: none, the paper's start). It
+    stands for iteration 0's policy: iteration 1's MPC is seeded by it and its resampled runs start where
+    it drives (``trajopt.start_states``), iteration 1's DAgger stage (when on) labels its states, and
+    iteration 1's cloning is warm-started from it, so its widths must be ``[bc]``'s. A relative path is
+    taken from the config file's directory. ``collect.policy_runs_per_design`` adds its runs to the model's
+    data. So a new run can go on from the shipped policy (``robotd/assets/policy``) instead of from nothing."""
     sim: SimSection = field(default_factory=SimSection)
     collect: CollectConfig = field(default_factory=CollectConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -346,6 +363,8 @@ class MBRLConfig:
             raise TrainConfigError("iterations must be at least 1")
         if self.trajopt.execute > self.trajopt.horizon:
             raise TrainConfigError("trajopt.execute must not exceed trajopt.horizon")
+        if self.collect.policy_runs_per_design and not self.init_policy:
+            raise TrainConfigError("collect.policy_runs_per_design needs a policy to drive: set init_policy")
         if self.trajopt.start_states not in START_STATES:
             raise TrainConfigError(f"trajopt.start_states must be one of {', '.join(START_STATES)}, "
                                    f"got {self.trajopt.start_states!r}")
@@ -461,10 +480,26 @@ def load_config(path: Path) -> MBRLConfig:
     the problem."""
     data, chain = resolve_toml(Path(path))
     where = str(path) if len(chain) == 1 else f"{path} (with bases {', '.join(str(c) for c in chain[1:])})"
+    data = with_absolute_paths(data, chain, where)
     try:
         return _build(MBRLConfig, data, where)
     except DesignError as exc:
         raise TrainConfigError(f"{where}: {exc}") from None
+
+
+def with_absolute_paths(data: dict[str, Any], chain: list[Path], where: str) -> dict[str, Any]:
+    """``data`` (settings of :func:`resolve_toml`) with ``init_policy`` an absolute path: a relative one is
+    taken from the directory of the file in the ``base`` chain that sets it. Raise TrainConfigError when
+    it is not a checkpoint directory."""
+    value = data.get("init_policy")
+    if not isinstance(value, str) or not value:
+        return data
+    setter = next((c for c in chain if "init_policy" in _read_toml(c)), chain[0])
+    path = (setter.parent / value).resolve()
+    if not (path / "manifest.json").is_file():
+        raise TrainConfigError(f"{where}: init_policy {value!r} is not a checkpoint directory (no "
+                               f"{path / 'manifest.json'})")
+    return {**data, "init_policy": str(path)}
 
 
 def config_from_dict(data: dict[str, Any], where: str) -> MBRLConfig:

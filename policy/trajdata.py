@@ -10,14 +10,17 @@ refit reads them with the same loader as the random data.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from modules_hw.design import Design
 from policy.rundir import atomic_path
+
+if TYPE_CHECKING:
+    from sim_backend.env import SimConfig
 
 __all__ = ["TrajData", "save_trajdata", "load_trajdata", "TRAJ_FORMAT"]
 
@@ -60,7 +63,7 @@ class TrajData:
                         cat("goals"), parts[0].dt)
 
 
-def _meta(data: TrajData) -> dict[str, Any]:
+def _meta(data: TrajData, source: str, sim: SimConfig | None) -> dict[str, Any]:
     d = data.design
     joints = [j for m in d.modules for j in d.catalog[m.type].joints]
     modules, start = [], 0
@@ -73,16 +76,19 @@ def _meta(data: TrajData) -> dict[str, Any]:
         "format": TRAJ_FORMAT[0], "version": TRAJ_FORMAT[1], "design": d.label(), "design_tree": d.to_tree(),
         "modules": modules, "joint_names": d.joint_names(), "vmax": [j.vmax for j in joints],
         "effort": [j.effort for j in joints], "dt": data.dt, "T": int(data.actions.shape[1]),
-        "start_noise": False, "catalog": d.catalog.to_json(), "source": "trajopt",
+        "start_noise": False, "catalog": d.catalog.to_json(), "source": source,
+        **({"sim": asdict(sim)} if sim is not None else {}),
     }
 
 
-def save_trajdata(data: TrajData, path: Path) -> Path:
-    """Write atomically (uncompressed npz, no pickle)."""
+def save_trajdata(data: TrajData, path: Path, source: str = "trajopt", sim: SimConfig | None = None) -> Path:
+    """Write atomically (uncompressed npz, no pickle). ``source``: what made the runs (meta ``source``);
+    ``sim``: the simulated world they ran in, recorded in the meta as the random rollouts record it, so
+    a model fit refuses them in a run of another world."""
     arrays = {
         "states": data.states.astype(np.float32), "actions": data.actions.astype(np.float32),
         "torques": data.torques.astype(np.float32), "valid": data.valid.astype(bool),
-        "goals": data.goals.astype(np.float32), "meta": np.array(json.dumps(_meta(data))),
+        "goals": data.goals.astype(np.float32), "meta": np.array(json.dumps(_meta(data, source, sim))),
     }
     with atomic_path(Path(path)) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)  # type: ignore[arg-type]

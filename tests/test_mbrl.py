@@ -9,7 +9,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -397,6 +397,86 @@ def test_dagger_turned_on_by_an_extension_relabels_only_iterations_not_cloned_ye
     assert not any(off.runs_dagger(i) for i in (1, 2, 3, 4))
 
 
+@pytest.mark.slow
+def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
+    import torch
+
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
+    from policy.dagger import load_dagger
+    from policy.policy_net import build_policy
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY))
+    torch.manual_seed(123)
+    init = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
+    save_checkpoint(tmp_path / "init", init, make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(),
+                                                           dt=1 / 12, trained=True))
+    # the init policy, relative to the config file, drives 2 runs per design for the model, seeds and starts
+    # iteration 1's MPC, is relabelled by DAgger and warm-starts the cloning
+    config = _write(tmp_path / "from.toml", TINY.replace("iterations = 2", 'iterations = 1\ninit_policy = "init"')
+                    .replace("workers = 1\n", "workers = 1\npolicy_runs_per_design = 2\n", 1)
+                    .replace("[trajopt]\n", '[trajopt]\nstart_states = "student"\n')
+                    + "\n[dagger]\nruns_per_design = 2\n")
+    run = tmp_path / "run"
+    assert run_from_config(config, run) == 0
+    assert json.loads((run / "config.json").read_text())["init_policy"] == str((tmp_path / "init").resolve())
+
+    for n in ("wnwwnw", "lnllnl"):
+        runs = load_trajdata(run / "data" / "policy" / f"{n}.npz")
+        meta = load_rollouts(run / "data" / "policy" / f"{n}.npz").meta
+        assert runs.states.shape[:2] == (2, 31) and meta["source"] == "policy"
+        assert meta["sim"] == json.loads(json.dumps(asdict(cfg.sim.world())))  # the run's world, recorded
+    model_1 = json.loads((run / "stages" / "model_1.json").read_text())["summary"]
+    from policy.data import load_rollouts as load_design_rollouts
+
+    random = load_design_rollouts(run / "data" / "random", ["wnwwnw", "lnllnl"])
+    random_train = sum(r.split(0.1, seed=0)[0].num_episodes for r in random.values())
+    assert model_1["model_train_episodes"] == random_train + 2 * 2  # the splines and the policy's runs
+    # round(0.5 x 3) = 2 of iteration 1's MPC runs start where the init policy drove (joint noise), 1 from rest
+    mpc = load_trajdata(run / "iter1" / "trajopt" / "lnllnl.npz")
+    assert not np.allclose(mpc.states[0, 0], mpc.states[2, 0]) and not np.allclose(mpc.states[1, 0], mpc.states[2, 0])
+    # iteration 1 has a DAgger stage (iteration 1 of a run from nothing has no student to relabel)
+    labelled = load_dagger(run / "iter1" / "dagger" / "wnwwnw.npz")
+    assert labelled.states.shape[0] == 2 and labelled.labelled.sum() > 0
+    # the cloning went on from the init policy: 20 small steps leave it far nearer it than a fresh network
+    trained = load_checkpoint(run / "iter1" / "policy", kind="policy")[0]
+    torch.manual_seed(cfg.seed + 1)
+    fresh = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
+    distance = lambda a, b: sum(float((x - y).abs().sum()) for x, y in zip(a.parameters(), b.parameters(),  # noqa: E731
+                                                                             strict=True))
+    assert 0 < distance(trained, init) < 0.2 * distance(trained, fresh)
+
+
+def test_an_init_policy_must_be_a_gnn_policy_of_the_clonings_widths(tmp_path: Path) -> None:
+    import torch
+
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import make_manifest, save_checkpoint
+    from policy.mbrl import check_init_policy
+    from policy.policy_net import build_policy
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY))
+    narrow = replace(cfg.bc, hidden=20).gnn()
+    save_checkpoint(tmp_path / "narrow", build_policy(DEFAULT_CATALOG, narrow),
+                    make_manifest("policy", "gnn", DEFAULT_CATALOG, narrow, dt=1 / 12))
+    with_init = _write(tmp_path / "from.toml", 'base = "tiny.toml"\ninit_policy = "narrow"\n')
+    with pytest.raises(TrainConfigError, match=r"init_policy .*narrow: its widths differ from \[bc\]'s: hidden 20 "
+                                               r"\(config 32\)"):
+        check_init_policy(load_config(with_init))
+    with pytest.raises(TrainConfigError, match="its widths differ"):
+        run_from_config(with_init, tmp_path / "run")
+    assert not (tmp_path / "run" / "data").exists()  # refused before anything ran
+    model = tmp_path / "model"
+    save_checkpoint(model, torch.nn.Linear(1, 1), make_manifest("model", "gnn", DEFAULT_CATALOG, narrow))
+    with pytest.raises(TrainConfigError, match="init_policy: .*model"):
+        check_init_policy(load_config(_write(tmp_path / "m.toml", 'base = "tiny.toml"\ninit_policy = "model"\n')))
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
 BAD_CONFIGS = [
     ("[model]\nhiden = 3\n", "unknown key.*hiden"),
     ("designs = 'llllxl'\n", "llllxl"),
@@ -409,6 +489,10 @@ BAD_CONFIGS = [
     ("[model]\nnll_beta = 1.5\n", r"model\.nll_beta must lie in \[0, 1\], got 1\.5"),
     ("[bc]\ndata_iterations = -2\n", r"bc\.data_iterations must be 0 \(all\) or more, got -2"),
     ("[trajopt]\nstart_states = 'policy'\n", r"trajopt\.start_states must be one of mpc, student, got 'policy'"),
+    ("[collect]\npolicy_runs_per_design = 2\n", r"collect\.policy_runs_per_design needs a policy to drive: set "
+                                                 r"init_policy"),
+    ("[collect]\npolicy_noise = -0.1\n", r"collect\.policy_noise must be >= 0, got -0\.1"),
+    ("init_policy = 'nowhere'\n", r"init_policy 'nowhere' is not a checkpoint directory \(no .*nowhere"),
 ]
 """A config text and the error it must raise (a regular expression)."""
 
@@ -554,11 +638,19 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     assert soft9s == replace(soft8, iterations=9, trajopt=replace(soft8.trajopt, start_states="student"))
     assert load_config(root / "cpu_soft10d.toml") == replace(
         soft9s, iterations=10, dagger=DaggerConfig(runs_per_design=24))
+    # going on from the shipped policy (its path taken from the config file's directory)
+    assert load_config(root / "cpu_soft_from_policy.toml") == replace(
+        soft_config, iterations=2, init_policy=str((root.parent / "robotd" / "assets" / "policy").resolve()),
+        collect=replace(soft_config.collect, policy_runs_per_design=160),
+        trajopt=replace(soft_config.trajopt, start_states="student"), dagger=DaggerConfig(runs_per_design=24),
+        bc=replace(soft_config.bc, data_iterations=0, steps=6000, max_seconds=0.0, lr=0.0015, lr_final_factor=0.05))
+    assert all(load_config(p).init_policy == "" for p in root.glob("*.toml")
+               if p.name not in ("robot.example.toml", "cpu_soft_from_policy.toml"))  # from nothing everywhere else
     assert all(load_config(p).dagger == DaggerConfig() for p in root.glob("*.toml")
-               if p.name not in ("robot.example.toml", "cpu_soft10d.toml"))  # off everywhere else
+               if p.name not in ("robot.example.toml", "cpu_soft10d.toml", "cpu_soft_from_policy.toml"))
     soft = [p.name for p in root.glob("*.toml")
             if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml", "cpu_soft8.toml",
-                              "cpu_soft9s.toml", "cpu_soft10d.toml")
+                              "cpu_soft9s.toml", "cpu_soft10d.toml", "cpu_soft_from_policy.toml")
             and load_config(p).sim != SimSection()]
     assert not soft, soft
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
