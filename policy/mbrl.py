@@ -153,7 +153,8 @@ class Loop:
         return {"files": len(files), "rollouts": n, "steps": n * c.steps}
 
     def _extra_dirs(self) -> list[tuple[str, Path, list[str], int]]:
-        """(family, directory, designs, rollouts per joint) of the extra action families the config asks for."""
+        """(family, directory, designs, count) of the extra data the config asks for: rollouts per joint of
+        the periodic and gait action families, runs per design of the ``init_policy`` (family "policy")."""
         c = self.cfg.collect
         legged = [d for d in self.names if has_legs(Design.from_name(d))]
         wanted = (("periodic", self.names, c.periodic_per_joint), ("gait", legged, c.gait_per_joint),
