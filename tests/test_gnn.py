@@ -185,7 +185,10 @@ def test_fused_mlp_gives_the_plain_layers_values_and_gradients(rows: int, input_
         seq.zero_grad(set_to_none=True)
         x.grad = None
     for a, b in zip(*grads, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        # a gradient is a float32 sum over the rows, chunk by chunk here and in one product there: its rounding
+        # error grows with its size (8195 rows: about 2e-5 from a float64 reference for either path at |g| ~ 10-100),
+        # so the tolerance is relative to the largest entry; a lost or doubled chunk is off by O(|g|)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * max(1.0, float(b.abs().max())))
 
 
 def test_fused_mlp_steps_aside_under_torch_func() -> None:

@@ -442,8 +442,8 @@ def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
     trained = load_checkpoint(run / "iter1" / "policy", kind="policy")[0]
     torch.manual_seed(cfg.seed + 1)
     fresh = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
-    distance = lambda a, b: sum(float((x - y).abs().sum()) for x, y in zip(a.parameters(), b.parameters(),  # noqa: E731
-                                                                             strict=True))
+    distance = lambda a, b: sum(float((x - y).detach().abs().sum())  # noqa: E731
+                                for x, y in zip(a.parameters(), b.parameters(), strict=True))
     assert 0 < distance(trained, init) < 0.2 * distance(trained, fresh)
 
 
