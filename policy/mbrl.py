@@ -16,7 +16,9 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
                  (:mod:`policy.dagger`);
    ``bc_i``      behaviour cloning of the GNN policy on iteration i's data
                  (and its DAgger labels), warm-started from the previous policy;
-   ``eval_i``    the velocity-matching metric of the policy in PyBullet;
+   ``eval_i``    the velocity-matching metric of the policy in PyBullet (with
+                 ``[bc] keep_best``, not in the paper, the previous policy stays
+                 iteration i's when it scores higher than the cloning);
 3. ``final``: the best iteration's policy (by its mean metric on the
    per-iteration designs) evaluated on ``eval.final_designs`` and exported
    with its results to ``RUN/policy``.
@@ -125,6 +127,10 @@ class Loop:
 
     def dagger_path(self, i: int) -> Path:
         return self.it_dir(i) / "dagger"
+
+    def cloned_path(self, i: int) -> Path:
+        """Where iteration ``i``'s cloning is moved when ``bc.keep_best`` keeps the previous policy instead."""
+        return self.it_dir(i) / "policy_cloned"
 
     # -- the loop ---------------------------------------------------------------
 
@@ -298,17 +304,52 @@ class Loop:
         )
 
     def evaluate(self, i: int) -> dict[str, Any]:
-        results = _evaluate(self.policy_path(i), design_set(self.cfg.eval.designs), self.cfg, self.progress)
+        """Evaluate iteration ``i``'s cloning; with ``bc.keep_best``, keep the previous policy if it scores higher."""
+        cloned = self.cloned_path(i) if self.cloned_path(i).exists() else self.policy_path(i)  # a rerun: moved
+        results = _evaluate(cloned, design_set(self.cfg.eval.designs), self.cfg, self.progress)
         eval_report.write_all(results, self.it_dir(i) / "eval")
         means = eval_report.set_means(results)
+        kept: dict[str, Any] = {}
+        previous = self.previous_policy(i) if self.cfg.bc.keep_best else None
+        if previous is not None:
+            before = self.previous_means(i)
+            kept = {"kept_previous": int(before["all"] > means["all"]),
+                    **{f"cloned_metric_{k}": v for k, v in means.items()}}
+            if kept["kept_previous"]:
+                self.keep_previous(i, previous, before["all"], means["all"])
+                means = before
         row: dict[str, Any] = {"iteration": i}
         for stage in (f"model_{i}", f"trajopt_{i}", f"dagger_{i}", f"bc_{i}"):
             if not self.run.done(stage):
                 continue  # a dagger stage the config does not run
             row.update({k: v for k, v in self.run.summary(stage).items() if isinstance(v, int | float)})
         row.update({f"policy_metric_{k}": v for k, v in means.items()})
+        row.update(kept)
         self.run.append_metrics(row)
-        return {f"policy_metric_{k}": v for k, v in means.items()}
+        return {**{f"policy_metric_{k}": v for k, v in means.items()}, **kept}
+
+    def previous_means(self, i: int) -> dict[str, float]:
+        """The set means of the policy iteration ``i`` went on from: iteration ``i - 1``'s evaluation, or for
+        iteration 1 the init policy evaluated now the same way (its report in ``iter1/eval_init``)."""
+        if i > 1:
+            summary = self.run.summary(f"eval_{i - 1}")
+            return {k.removeprefix("policy_metric_"): float(v) for k, v in summary.items()
+                    if k.startswith("policy_metric_")}
+        results = _evaluate(Path(self.cfg.init_policy), design_set(self.cfg.eval.designs), self.cfg, self.progress)
+        eval_report.write_all(results, self.it_dir(i) / "eval_init")
+        return eval_report.set_means(results)
+
+    def keep_previous(self, i: int, previous: Path, metric: float, cloned_metric: float) -> None:
+        """Make iteration ``i``'s policy a copy of ``previous`` (manifest entry ``kept``), the cloning moved aside."""
+        cloned = self.cloned_path(i)
+        if not cloned.exists():
+            self.policy_path(i).rename(cloned)
+        net, manifest = load_checkpoint(previous, kind="policy")
+        manifest["kept"] = {"iteration": i, "from": str(previous), "metric_all": metric,
+                            "cloned_metric_all": cloned_metric, "cloned": str(cloned)}
+        save_checkpoint(self.policy_path(i), net, manifest)
+        self.run.log(f"iteration {i}: kept {previous} ({metric:.3f}) over the new cloning ({cloned_metric:.3f}), "
+                     f"which is in {cloned}")
 
     def _bar(self, items: Iterable[Any], desc: str, total: int | None = None) -> Any:
         from tqdm import tqdm
@@ -471,13 +512,15 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "collect.gait_per_joint",
                      "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after",
                      "trajopt.start_states", "bc.steps", "bc.max_seconds", "bc.mirror", "bc.data_iterations",
+                     "bc.keep_best",
                      "dagger.runs_per_design", "dagger.every", "dagger.repeat",
                      "dagger.zero_seeds")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
 start; the cloning budget, whether it clones mirror pairs and how many iterations' runs it clones; whether and
-how much the student's states are relabelled). The sizes
+how much the student's states are relabelled; whether a cloning that scores lower than the policy it went on
+from replaces it). The sizes
 of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")

@@ -272,6 +272,14 @@ class BCConfig:
     """Also clone the left/right mirror image of every training pair (``policy.mirror``; a symmetric
     design's mirror pairs join its own, others' join their mirror design's). The paper: off. Held-out
     pairs are split off first and are not mirrored."""
+    keep_best: bool = False
+    """Keep the policy an iteration went on from (the previous iteration's, or ``init_policy``'s for
+    iteration 1) when it scores higher than the new cloning on the per-iteration evaluation
+    (``[eval] designs``): the iteration's policy is then a copy of it, with a ``kept`` entry in its
+    manifest, and the cloning stays beside it in ``iterN/policy_cloned``. Later iterations seed, start,
+    relabel and warm-start from the kept policy. The paper: off (every cloning is its iteration's
+    policy). On, a run that goes on from a policy better than its first teachers does not clone it
+    away (docs/policy_report.md, "Going on from the shipped policy")."""
     noise_rpy: float = 2e-3
     """Measurement noise std on roll and pitch [rad]."""
     noise_ang_vel: float = 5e-3

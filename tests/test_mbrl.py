@@ -397,6 +397,64 @@ def test_dagger_turned_on_by_an_extension_relabels_only_iterations_not_cloned_ye
     assert not any(off.runs_dagger(i) for i in (1, 2, 3, 4))
 
 
+def test_keep_best_keeps_the_policy_gone_on_from_when_the_cloning_scores_lower(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    import policy.mbrl as mbrl
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import load_checkpoint, make_manifest, save_checkpoint
+    from policy.evaluate import DesignResult
+    from policy.policy_net import build_policy
+    from policy.rundir import RunDir
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY))
+    nets = {}
+    for k, name in enumerate(("init", "run/iter1/policy", "run/iter2/policy")):
+        torch.manual_seed(k)
+        nets[name] = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
+        save_checkpoint(tmp_path / name, nets[name], make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(),
+                                                                   dt=1 / 12, trained=True, note=name))
+    # the evaluation's figures, by checkpoint: iteration 1's cloning scores below the init policy, iteration 2's
+    # above the policy iteration 2 went on from (iteration 1's, i.e. the kept init policy)
+    scores = {"init": 0.625, "run/iter1/policy": 0.375, "run/iter1/policy_cloned": 0.375, "run/iter2/policy": 0.75}
+    evaluated = []
+
+    def fake_evaluate(path: Path, names: list[str], *_: object) -> list[DesignResult]:
+        evaluated.append(str(path.relative_to(tmp_path)))
+        return [DesignResult(n, (scores[evaluated[-1]],) * 6, 0) for n in names]
+
+    monkeypatch.setattr(mbrl, "_evaluate", fake_evaluate)
+    keep = replace(cfg, init_policy=str(tmp_path / "init"), bc=replace(cfg.bc, keep_best=True))
+    run = RunDir(tmp_path / "run")
+    loop = mbrl.Loop(keep, run, progress=False)
+    first = run.run_stage("eval_1", lambda: loop.evaluate(1))
+    assert evaluated == ["run/iter1/policy", "init"]
+    assert first["kept_previous"] == 1 and first["policy_metric_all"] == 0.625 and first["cloned_metric_all"] == 0.375
+    kept, manifest = load_checkpoint(loop.policy_path(1), kind="policy")
+    assert manifest["note"] == "init" and manifest["kept"]["from"] == str(tmp_path / "init")
+    for a, b in zip(kept.parameters(), nets["init"].parameters(), strict=True):
+        assert torch.equal(a, b)
+    cloned, manifest = load_checkpoint(loop.cloned_path(1), kind="policy")
+    assert manifest["note"] == "run/iter1/policy" and "kept" not in manifest
+    # a rerun of the stage (interrupted after the move) evaluates the cloning where it was moved
+    assert loop.evaluate(1)["kept_previous"] == 1 and evaluated[-2:] == ["run/iter1/policy_cloned", "init"]
+    assert load_checkpoint(loop.policy_path(1), kind="policy")[1]["note"] == "init"
+    # iteration 2 compares with iteration 1's evaluation (no new one) and keeps its better cloning
+    evaluated.clear()
+    second = loop.evaluate(2)
+    assert evaluated == ["run/iter2/policy"] and second["kept_previous"] == 0 and second["policy_metric_all"] == 0.75
+    assert not loop.cloned_path(2).exists() and load_checkpoint(loop.policy_path(2), kind="policy")[1]["note"] \
+        == "run/iter2/policy"
+    rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    assert [(r["kept_previous"], r["policy_metric_all"], r["cloned_metric_all"]) for r in rows] == [
+        ("1", "0.625", "0.375"), ("0", "0.75", "0.75")]
+    # off (the paper's): the cloning is the iteration's policy whatever the policy before it scored
+    evaluated.clear()
+    plain = mbrl.Loop(replace(keep, bc=cfg.bc), RunDir(tmp_path / "run"), progress=False)
+    assert "kept_previous" not in plain.evaluate(2) and evaluated == ["run/iter2/policy"]
+
+
 @pytest.mark.slow
 def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
     import torch
@@ -643,7 +701,8 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
         soft_config, iterations=2, init_policy=str((root.parent / "robotd" / "assets" / "policy").resolve()),
         collect=replace(soft_config.collect, policy_runs_per_design=160),
         trajopt=replace(soft_config.trajopt, start_states="student"), dagger=DaggerConfig(runs_per_design=24),
-        bc=replace(soft_config.bc, data_iterations=0, steps=6000, max_seconds=0.0, lr=0.0015, lr_final_factor=0.05))
+        bc=replace(soft_config.bc, data_iterations=0, steps=6000, max_seconds=0.0, lr=0.0015, lr_final_factor=0.05,
+                   keep_best=True))
     assert all(load_config(p).init_policy == "" for p in root.glob("*.toml")
                if p.name not in ("robot.example.toml", "cpu_soft_from_policy.toml"))  # from nothing everywhere else
     assert all(load_config(p).dagger == DaggerConfig() for p in root.glob("*.toml")
