@@ -17,8 +17,9 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
    ``bc_i``      behaviour cloning of the GNN policy on iteration i's data
                  (and its DAgger labels), warm-started from the previous policy;
    ``eval_i``    the velocity-matching metric of the policy in PyBullet (with
-                 ``[bc] keep_best``, not in the paper, the previous policy stays
-                 iteration i's when it scores higher than the cloning);
+                 ``[bc] keep_best``, not in the paper, the best policy before it,
+                 ``init_policy``'s included (stage ``eval_0``), stays iteration i's
+                 when it scored higher than the cloning);
 3. ``final``: the best iteration's policy (by its mean metric on the
    per-iteration designs) evaluated on ``eval.final_designs`` and exported
    with its results to ``RUN/policy``.
@@ -136,6 +137,8 @@ class Loop:
 
     def execute(self) -> dict[str, Any]:
         self.run.run_stage("collect", self.collect)
+        if self.cfg.bc.keep_best and self.cfg.init_policy:
+            self.run.run_stage("eval_0", self.evaluate_init)
         for i in range(1, self.cfg.iterations + 1):
             self.run.run_stage(f"model_{i}", lambda i=i: self.model(i))  # type: ignore[misc]
             self.run.run_stage(f"trajopt_{i}", lambda i=i: self.trajopt(i))  # type: ignore[misc]
@@ -304,19 +307,20 @@ class Loop:
         )
 
     def evaluate(self, i: int) -> dict[str, Any]:
-        """Evaluate iteration ``i``'s cloning; with ``bc.keep_best``, keep the previous policy if it scores higher."""
+        """Evaluate iteration ``i``'s cloning; with ``bc.keep_best``, keep the best policy before it if that
+        scored higher (:meth:`best_before`)."""
         cloned = self.cloned_path(i) if self.cloned_path(i).exists() else self.policy_path(i)  # a rerun: moved
         results = _evaluate(cloned, design_set(self.cfg.eval.designs), self.cfg, self.progress)
         eval_report.write_all(results, self.it_dir(i) / "eval")
         means = eval_report.set_means(results)
         kept: dict[str, Any] = {}
-        previous = self.previous_policy(i) if self.cfg.bc.keep_best else None
-        if previous is not None:
-            before = self.previous_means(i)
-            kept = {"kept_previous": int(before["all"] > means["all"]),
-                    **{f"cloned_metric_{k}": v for k, v in means.items()}}
-            if kept["kept_previous"]:
-                self.keep_previous(i, previous, before["all"], means["all"])
+        best = self.best_before(i) if self.cfg.bc.keep_best else None
+        if best is not None:
+            j, before = best
+            kept = {"kept_best": int(before["all"] > means["all"]), **{f"cloned_metric_{k}": v for k, v in means.items()}}
+            if kept["kept_best"]:
+                self.keep(i, j, before["all"], means["all"])
+                kept["kept_iteration"] = j
                 means = before
         row: dict[str, Any] = {"iteration": i}
         for stage in (f"model_{i}", f"trajopt_{i}", f"dagger_{i}", f"bc_{i}"):
@@ -328,27 +332,34 @@ class Loop:
         self.run.append_metrics(row)
         return {**{f"policy_metric_{k}": v for k, v in means.items()}, **kept}
 
-    def previous_means(self, i: int) -> dict[str, float]:
-        """The set means of the policy iteration ``i`` went on from: iteration ``i - 1``'s evaluation, or for
-        iteration 1 the init policy evaluated now the same way (its report in ``iter1/eval_init``)."""
-        if i > 1:
-            summary = self.run.summary(f"eval_{i - 1}")
-            return {k.removeprefix("policy_metric_"): float(v) for k, v in summary.items()
-                    if k.startswith("policy_metric_")}
+    def evaluate_init(self) -> dict[str, Any]:
+        """Stage ``eval_0`` (``bc.keep_best`` with an ``init_policy``): the init policy's evaluation, the first
+        policy later clonings must beat (its report in ``RUN/eval_init``)."""
         results = _evaluate(Path(self.cfg.init_policy), design_set(self.cfg.eval.designs), self.cfg, self.progress)
-        eval_report.write_all(results, self.it_dir(i) / "eval_init")
-        return eval_report.set_means(results)
+        eval_report.write_all(results, self.run.path / "eval_init")
+        return {f"policy_metric_{k}": v for k, v in eval_report.set_means(results).items()}
 
-    def keep_previous(self, i: int, previous: Path, metric: float, cloned_metric: float) -> None:
-        """Make iteration ``i``'s policy a copy of ``previous`` (manifest entry ``kept``), the cloning moved aside."""
+    def best_before(self, i: int) -> tuple[int, dict[str, float]] | None:
+        """The best-scoring policy before iteration ``i``'s cloning, as (iteration, set means), 0 for the init
+        policy: of the evaluated ones, the init policy (stage ``eval_0``) and iterations 1 to ``i - 1``
+        (the first of equals). None when there is none (iteration 1 of a run from nothing)."""
+        scored = [(j, self.run.summary(f"eval_{j}")) for j in range(i) if self.run.done(f"eval_{j}")]
+        means = [(j, {k.removeprefix("policy_metric_"): float(v) for k, v in s.items() if k.startswith("policy_metric_")})
+                 for j, s in scored]
+        return max(means, key=lambda m: m[1]["all"]) if means else None
+
+    def keep(self, i: int, j: int, metric: float, cloned_metric: float) -> None:
+        """Make iteration ``i``'s policy a copy of iteration ``j``'s (0: the init policy), with a ``kept`` entry in
+        its manifest; the cloning is moved to :meth:`cloned_path`."""
+        source = self.policy_path(j) if j > 0 else Path(self.cfg.init_policy)
         cloned = self.cloned_path(i)
         if not cloned.exists():
             self.policy_path(i).rename(cloned)
-        net, manifest = load_checkpoint(previous, kind="policy")
-        manifest["kept"] = {"iteration": i, "from": str(previous), "metric_all": metric,
+        net, manifest = load_checkpoint(source, kind="policy")
+        manifest["kept"] = {"iteration": i, "from": str(source), "metric_all": metric,
                             "cloned_metric_all": cloned_metric, "cloned": str(cloned)}
         save_checkpoint(self.policy_path(i), net, manifest)
-        self.run.log(f"iteration {i}: kept {previous} ({metric:.3f}) over the new cloning ({cloned_metric:.3f}), "
+        self.run.log(f"iteration {i}: kept {source} ({metric:.3f}) over the new cloning ({cloned_metric:.3f}), "
                      f"which is in {cloned}")
 
     def _bar(self, items: Iterable[Any], desc: str, total: int | None = None) -> Any:
@@ -519,8 +530,8 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
 start; the cloning budget, whether it clones mirror pairs and how many iterations' runs it clones; whether and
-how much the student's states are relabelled; whether a cloning that scores lower than the policy it went on
-from replaces it). The sizes
+how much the student's states are relabelled; whether a cloning that scores lower than the best policy before
+it replaces it). The sizes
 of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")

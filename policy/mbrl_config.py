@@ -273,13 +273,13 @@ class BCConfig:
     design's mirror pairs join its own, others' join their mirror design's). The paper: off. Held-out
     pairs are split off first and are not mirrored."""
     keep_best: bool = False
-    """Keep the policy an iteration went on from (the previous iteration's, or ``init_policy``'s for
-    iteration 1) when it scores higher than the new cloning on the per-iteration evaluation
-    (``[eval] designs``): the iteration's policy is then a copy of it, with a ``kept`` entry in its
-    manifest, and the cloning stays beside it in ``iterN/policy_cloned``. Later iterations seed, start,
-    relabel and warm-start from the kept policy. The paper: off (every cloning is its iteration's
-    policy). On, a run that goes on from a policy better than its first teachers does not clone it
-    away (docs/policy_report.md, "Going on from the shipped policy")."""
+    """Keep the best policy before an iteration's cloning when it scored higher than the cloning on the
+    per-iteration evaluation (``[eval] designs``): of ``init_policy`` (evaluated once, stage ``eval_0``)
+    and the earlier iterations' policies. The iteration's policy is then a copy of it, with a ``kept``
+    entry in its manifest, and the cloning stays beside it in ``iterN/policy_cloned``; the next
+    iteration seeds, starts, relabels and warm-starts from it. The paper: off (every cloning is its
+    iteration's policy). On, a run that goes on from a policy better than its first teachers does not
+    clone it away (docs/policy_report.md, "Going on from the shipped policy")."""
     noise_rpy: float = 2e-3
     """Measurement noise std on roll and pitch [rad]."""
     noise_ang_vel: float = 5e-3

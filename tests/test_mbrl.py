@@ -397,7 +397,7 @@ def test_dagger_turned_on_by_an_extension_relabels_only_iterations_not_cloned_ye
     assert not any(off.runs_dagger(i) for i in (1, 2, 3, 4))
 
 
-def test_keep_best_keeps_the_policy_gone_on_from_when_the_cloning_scores_lower(
+def test_keep_best_keeps_the_best_policy_so_far_when_the_cloning_scores_lower(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import torch
 
@@ -410,14 +410,14 @@ def test_keep_best_keeps_the_policy_gone_on_from_when_the_cloning_scores_lower(
 
     cfg = load_config(_write(tmp_path / "tiny.toml", TINY))
     nets = {}
-    for k, name in enumerate(("init", "run/iter1/policy", "run/iter2/policy")):
+    for k, name in enumerate(("init", "run/iter1/policy", "run/iter2/policy", "run/iter3/policy")):
         torch.manual_seed(k)
         nets[name] = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
         save_checkpoint(tmp_path / name, nets[name], make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(),
                                                                    dt=1 / 12, trained=True, note=name))
-    # the evaluation's figures, by checkpoint: iteration 1's cloning scores below the init policy, iteration 2's
-    # above the policy iteration 2 went on from (iteration 1's, i.e. the kept init policy)
-    scores = {"init": 0.625, "run/iter1/policy": 0.375, "run/iter1/policy_cloned": 0.375, "run/iter2/policy": 0.75}
+    # the evaluation's figures, by checkpoint (a moved cloning keeps its figure)
+    scores = {"init": 0.625, "run/iter1/policy": 0.375, "run/iter2/policy": 0.5, "run/iter2/policy_cloned": 0.5,
+              "run/iter3/policy": 0.75}
     evaluated = []
 
     def fake_evaluate(path: Path, names: list[str], *_: object) -> list[DesignResult]:
@@ -425,34 +425,41 @@ def test_keep_best_keeps_the_policy_gone_on_from_when_the_cloning_scores_lower(
         return [DesignResult(n, (scores[evaluated[-1]],) * 6, 0) for n in names]
 
     monkeypatch.setattr(mbrl, "_evaluate", fake_evaluate)
-    keep = replace(cfg, init_policy=str(tmp_path / "init"), bc=replace(cfg.bc, keep_best=True))
+    with_init = replace(cfg, init_policy=str(tmp_path / "init"))
     run = RunDir(tmp_path / "run")
-    loop = mbrl.Loop(keep, run, progress=False)
-    first = run.run_stage("eval_1", lambda: loop.evaluate(1))
-    assert evaluated == ["run/iter1/policy", "init"]
-    assert first["kept_previous"] == 1 and first["policy_metric_all"] == 0.625 and first["cloned_metric_all"] == 0.375
-    kept, manifest = load_checkpoint(loop.policy_path(1), kind="policy")
+    # off (the paper's): iteration 1's cloning is its policy although the init policy is better
+    plain = mbrl.Loop(with_init, run, progress=False)
+    assert run.run_stage("eval_1", lambda: plain.evaluate(1)) == {"policy_metric_train": 0.375,
+                                                                    "policy_metric_all": 0.375}
+    # turned on from iteration 2: the init policy is evaluated once (stage eval_0) and beats both iteration 1's
+    # policy and iteration 2's cloning, so iteration 2's policy is a copy of it and the cloning is moved aside
+    loop = mbrl.Loop(replace(with_init, bc=replace(cfg.bc, keep_best=True)), run, progress=False)
+    assert run.run_stage("eval_0", loop.evaluate_init) == {"policy_metric_train": 0.625, "policy_metric_all": 0.625}
+    evaluated.clear()
+    second = run.run_stage("eval_2", lambda: loop.evaluate(2))
+    assert evaluated == ["run/iter2/policy"]  # the init policy's figure is eval_0's, iteration 1's eval_1's
+    assert second == {"policy_metric_train": 0.625, "policy_metric_all": 0.625, "kept_best": 1, "kept_iteration": 0,
+                      "cloned_metric_train": 0.5, "cloned_metric_all": 0.5}
+    kept, manifest = load_checkpoint(loop.policy_path(2), kind="policy")
     assert manifest["note"] == "init" and manifest["kept"]["from"] == str(tmp_path / "init")
     for a, b in zip(kept.parameters(), nets["init"].parameters(), strict=True):
         assert torch.equal(a, b)
-    cloned, manifest = load_checkpoint(loop.cloned_path(1), kind="policy")
-    assert manifest["note"] == "run/iter1/policy" and "kept" not in manifest
+    assert load_checkpoint(loop.cloned_path(2), kind="policy")[1]["note"] == "run/iter2/policy"
     # a rerun of the stage (interrupted after the move) evaluates the cloning where it was moved
-    assert loop.evaluate(1)["kept_previous"] == 1 and evaluated[-2:] == ["run/iter1/policy_cloned", "init"]
-    assert load_checkpoint(loop.policy_path(1), kind="policy")[1]["note"] == "init"
-    # iteration 2 compares with iteration 1's evaluation (no new one) and keeps its better cloning
-    evaluated.clear()
-    second = loop.evaluate(2)
-    assert evaluated == ["run/iter2/policy"] and second["kept_previous"] == 0 and second["policy_metric_all"] == 0.75
-    assert not loop.cloned_path(2).exists() and load_checkpoint(loop.policy_path(2), kind="policy")[1]["note"] \
-        == "run/iter2/policy"
+    assert loop.evaluate(2) == second and evaluated[-1] == "run/iter2/policy_cloned"
+    assert load_checkpoint(loop.policy_path(2), kind="policy")[1]["note"] == "init"
+    # iteration 3's cloning beats the best before it (0.625, the init policy and its copy): it stays
+    third = run.run_stage("eval_3", lambda: loop.evaluate(3))
+    assert third["kept_best"] == 0 and third["policy_metric_all"] == 0.75 and "kept_iteration" not in third
+    assert not loop.cloned_path(3).exists()
+    assert load_checkpoint(loop.policy_path(3), kind="policy")[1]["note"] == "run/iter3/policy"
     rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
-    assert [(r["kept_previous"], r["policy_metric_all"], r["cloned_metric_all"]) for r in rows] == [
-        ("1", "0.625", "0.375"), ("0", "0.75", "0.75")]
-    # off (the paper's): the cloning is the iteration's policy whatever the policy before it scored
-    evaluated.clear()
-    plain = mbrl.Loop(replace(keep, bc=cfg.bc), RunDir(tmp_path / "run"), progress=False)
-    assert "kept_previous" not in plain.evaluate(2) and evaluated == ["run/iter2/policy"]
+    assert [(r["policy_metric_all"], r.get("kept_best"), r.get("cloned_metric_all")) for r in rows] == [
+        ("0.375", "", ""), ("0.625", "1", "0.5"), ("0.75", "0", "0.75")]
+    assert mbrl.best_iteration(run, 3) == 3
+    # without an init policy iteration 1 has nothing to compare with
+    assert mbrl.Loop(replace(loop.cfg, init_policy=""), RunDir(tmp_path / "other"), progress=False).best_before(1) \
+        is None
 
 
 @pytest.mark.slow
@@ -474,6 +481,7 @@ def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
     config = _write(tmp_path / "from.toml", TINY.replace("iterations = 2", 'iterations = 1\ninit_policy = "init"')
                     .replace("workers = 1\n", "workers = 1\npolicy_runs_per_design = 2\n", 1)
                     .replace("[trajopt]\n", '[trajopt]\nstart_states = "student"\n')
+                    .replace("[bc]\n", "[bc]\nkeep_best = true\n")
                     + "\n[dagger]\nruns_per_design = 2\n")
     run = tmp_path / "run"
     assert run_from_config(config, run) == 0
@@ -496,8 +504,15 @@ def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
     # iteration 1 has a DAgger stage (iteration 1 of a run from nothing has no student to relabel)
     labelled = load_dagger(run / "iter1" / "dagger" / "wnwwnw.npz")
     assert labelled.states.shape[0] == 2 and labelled.labelled.sum() > 0
+    # keep_best: the init policy was evaluated (eval_0) and the better of it and the cloning is iteration 1's
+    init_metric = json.loads((run / "stages" / "eval_0.json").read_text())["summary"]["policy_metric_all"]
+    eval_1 = json.loads((run / "stages" / "eval_1.json").read_text())["summary"]
+    assert eval_1["kept_best"] == int(init_metric > eval_1["cloned_metric_all"])
+    assert eval_1["policy_metric_all"] == max(init_metric, eval_1["cloned_metric_all"])
+    assert (run / "iter1" / "policy_cloned").exists() == bool(eval_1["kept_best"])
     # the cloning went on from the init policy: 20 small steps leave it far nearer it than a fresh network
-    trained = load_checkpoint(run / "iter1" / "policy", kind="policy")[0]
+    cloning = "policy_cloned" if eval_1["kept_best"] else "policy"
+    trained = load_checkpoint(run / "iter1" / cloning, kind="policy")[0]
     torch.manual_seed(cfg.seed + 1)
     fresh = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
     distance = lambda a, b: sum(float((x - y).detach().abs().sum())  # noqa: E731
