@@ -502,9 +502,8 @@ def run_from_config(config_path: Path, run_dir: Path, threads: int | None = None
             run.marker("final").unlink(missing_ok=True)  # the best of more iterations is exported again
         after = json.loads(current)
         refits = [k for k in changed if k not in RESUME_MAY_CHANGE]
-        if refits:  # they apply from the first model stage not run yet
-            first = next((i for i in range(1, cfg.iterations + 1) if not run.done(f"model_{i}")), started + 1)
-            _record_changes(run, first, before, after, refits)
+        for first, keys in changes_by_first_iteration(run, refits, cfg.iterations, started).items():
+            _record_changes(run, first, before, after, keys)
         cores = [k for k in changed if k in RESUME_MAY_CHANGE]
         if cores:  # they apply from the next stage on
             first = next((i for i in range(1, cfg.iterations + 1) if not run.done(f"eval_{i}")), cfg.iterations)
@@ -538,6 +537,27 @@ RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.work
 """Settings any resume may change: how the work is spread over the cores. Rollouts, MPC runs and evaluations
 are seeded per item, so these change results only by floating-point summation order, except that a stage
 with a wall-time cap (model fits, behaviour cloning) gets through more or fewer steps before it."""
+
+
+def _first_stage(key: str) -> str:
+    """The first stage of an iteration that an :data:`EXTEND_MAY_CHANGE` setting governs (its stage name
+    without ``_i``): the model refit for the data and model settings, TrajOpt for the MPC runs, the
+    cloning for the cloning and DAgger settings (DAgger relabels only iterations not cloned yet), the
+    evaluation for ``bc.keep_best``."""
+    if key == "bc.keep_best":
+        return "eval"
+    return {"trajopt": "trajopt", "bc": "bc", "dagger": "bc"}.get(key.partition(".")[0], "model")
+
+
+def changes_by_first_iteration(run: RunDir, keys: list[str], iterations: int, started: int) -> dict[int, list[str]]:
+    """The changed settings ``keys`` grouped by the first iteration they apply to: the first whose stage they
+    govern (:func:`_first_stage`) has not run yet (``started + 1`` when all have)."""
+    out: dict[int, list[str]] = {}
+    for k in keys:
+        stage = _first_stage(k)
+        first = next((i for i in range(1, iterations + 1) if not run.done(f"{stage}_{i}")), started + 1)
+        out.setdefault(first, []).append(k)
+    return dict(sorted(out.items()))
 
 
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:

@@ -462,6 +462,21 @@ def test_keep_best_keeps_the_best_policy_so_far_when_the_cloning_scores_lower(
         is None
 
 
+def test_an_extensions_changes_apply_from_the_first_stage_they_govern_not_run_yet(tmp_path: Path) -> None:
+    from policy.mbrl import changes_by_first_iteration
+    from policy.rundir import RunDir
+
+    run = RunDir(tmp_path / "run")
+    for stage in ("model_1", "trajopt_1", "bc_1", "eval_1", "model_2", "trajopt_2", "dagger_2", "bc_2"):
+        run.run_stage(stage, dict)  # stopped in iteration 2's evaluation
+    keys = ["model.refit_steps", "collect.gait_per_joint", "trajopt.runs_per_design", "bc.steps",
+            "dagger.runs_per_design", "bc.keep_best"]
+    assert changes_by_first_iteration(run, keys, 4, 2) == {2: ["bc.keep_best"], 3: keys[:-1]}
+    run.run_stage("eval_2", dict)
+    assert changes_by_first_iteration(run, keys, 4, 2) == {3: keys}
+    assert changes_by_first_iteration(run, keys, 2, 2) == {3: keys}  # a finished run: its next iteration
+
+
 @pytest.mark.slow
 def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
     import torch
