@@ -1,7 +1,7 @@
 """DAgger relabelling: the MPC teacher labels the states its student drives the robot to.
 
     python -m policy.dagger --run runs/soft --model-iteration 8 --policy runs/soft/policy \\
-        --runs 24 --every 2 --out runs/soft/dagger_ship [--workers 2]
+        --runs 24 --every 2 --out runs/soft/dagger_ship [--workers 2] [--zero-seeds] [--verify]
 
 The MPC runs the policy is cloned on follow the teacher's own trajectories;
 a student that errs a little drifts to states those runs never visit, and
@@ -23,6 +23,12 @@ cloning sees is the one of :func:`policy.bc.bc_pairs`: the observation
 ``x_{t-1}`` (the policy's one-step latency) and the label at ``t``. The
 teacher's actions are not executed, so there is no applied torque to
 label: DAgger pairs carry velocity set points only (their torque mask is 0).
+
+With ``--verify`` (``[dagger] verify``) each label is checked in PyBullet before it is kept: from the
+student's state, the teacher's plan and the student's own actions each run for ``trajopt.execute`` steps,
+and the label is the teacher's action only where its plan moved the body closer to the goal; elsewhere it is
+the action the student took (:func:`verify_labels`). A teacher on a learned model can then only pull the
+student toward actions that did better in the simulator.
 
 Writes ``OUT/NAME.npz`` per design (format ``robotd-dagger`` 1: not MPC
 data, so the model refit never reads it) and ``OUT/summary.json``;
@@ -50,7 +56,7 @@ from policy.goals import DEFAULT_LIMITS, GoalLimits, sample_goal_velocities, vel
 from policy.mbrl_config import BCConfig
 from policy.rundir import atomic_path
 
-__all__ = ["DaggerData", "DAGGER_FORMAT", "student_runs", "label_states", "dagger_pairs", "save_dagger",
+__all__ = ["DaggerData", "DAGGER_FORMAT", "student_runs", "label_states", "verify_labels", "dagger_pairs", "save_dagger",
            "load_dagger", "load_dagger_dir", "with_dagger_pairs",
            "DaggerTask", "make_tasks", "label_designs", "summarise"]
 
@@ -117,13 +123,14 @@ def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, s
 def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, goal_velocities: np.ndarray,
                  plan: Any, seed_fn: Any, iterations: int, every: int, horizon: int,
                  limits: GoalLimits = DEFAULT_LIMITS, chunk: int = 512, zero_seeds: bool = False,
-                 ) -> tuple[np.ndarray, int]:
+                 plans: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """The teacher's labels ``[N, T, A]`` at every ``every``-th upright state from step 1 on (NaN elsewhere),
     and how many labels came from the zero-seeded plan.
 
     ``plan``/``seed_fn``: as :data:`policy.mpc.PlanFn`/:data:`policy.mpc.SeedFn`; the states are planned in
     batches of at most ``chunk``. With ``zero_seeds`` every state is planned from zero seeds as well and
-    the plan of lower cost on the model gives the label.
+    the plan of lower cost on the model gives the label. ``plans`` (``[N, T, K, A]``, K at most the horizon),
+    when given, receives the first K actions of each label's plan (the label first; untouched elsewhere).
     """
     n, steps, a = actions.shape
     labels = np.full((n, steps, a), np.nan)
@@ -143,14 +150,71 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
         u_prev = torch.as_tensor(actions[bs, tt - 1], dtype=torch.float32)
         t0 = torch.as_tensor(tt * limits.dt, dtype=torch.float32)
         controls, cost = plan(x0, g, seeds, u_prev, iterations, t0)
-        first = controls[0].detach()
+        controls = controls.detach()
         if zero_seeds and seed_fn is not None:  # without a seeder the first plan was from zeros already
             controls0, cost0 = plan(x0, g, torch.zeros_like(seeds), u_prev, iterations, t0)
             better = (cost0 < cost).detach()
-            first = torch.where(better[:, None], controls0[0].detach(), first)
+            controls = torch.where(better[None, :, None], controls0.detach(), controls)
             zero_wins += int(better.sum())
-        labels[bs, tt] = first.clamp(-1, 1).double().numpy()
+        labels[bs, tt] = controls[0].clamp(-1, 1).double().numpy()
+        if plans is not None:
+            plans[bs, tt] = controls[:plans.shape[2]].clamp(-1, 1).transpose(0, 1).double().numpy()
     return labels, zero_wins
+
+
+def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans: np.ndarray,
+                  goal_velocities: np.ndarray, sim: Any = None, dt: float = DEFAULT_LIMITS.dt,
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Check each label in the simulator: ``(labels, teacher_won)``, each label kept where the teacher's
+    plan does better than the student there and replaced by the student's own action elsewhere.
+
+    A teacher on a learned model may plan worse than the student it labels does; its label then pulls the
+    student down (docs/policy_report.md). So from the state the student was in at step t, PyBullet runs the
+    teacher's first K planned actions (``plans[b, t]``, K = ``plans.shape[2]``, fewer near the run's end) and,
+    from the same state, the K actions the student applied there; whichever moves the body closer to the
+    goal's displacement over those steps (the metric's window score, :func:`policy.evaluate.window_scores`;
+    a flip scores -inf) gives the label. The student's run is replayed exactly from the same rest pose
+    (PyBullet is deterministic) in one world; a second world is set to its state at t (body pose and twist,
+    joints) and both branches start from a snapshot of that. ``teacher_won``: ``[N, T]`` (False where not
+    labelled).
+    """
+    from policy.evaluate import window_displacements, window_scores
+    from sim_backend.env import ModularEnv
+
+    labels = np.array(labels, float)
+    n, steps, _ = actions.shape
+    won = np.zeros((n, steps), bool)
+    k_max = plans.shape[2]
+    goals = np.asarray(goal_velocities, float)
+
+    def score(env: ModularEnv, start: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
+        for u in us:
+            if env.step(u).terminated:
+                return -np.inf
+        moved = window_displacements(np.stack([start, env.base_state()]), window=1)
+        return float(window_scores(moved, goal * len(us) * dt)[0])
+
+    with ModularEnv(design, config=sim) as run, ModularEnv(design, config=sim) as branch:
+        branch.reset(seed=0)
+        for b in range(n):
+            todo = np.isfinite(labels[b]).all(-1)
+            if not todo.any():
+                continue
+            run.reset(seed=0)
+            for t in range(steps):
+                if todo[t]:
+                    k = min(k_max, steps - t)
+                    branch.set_state(run.module_states())
+                    start, snap = branch.base_state(), branch.snapshot()
+                    teacher = score(branch, start, plans[b, t, :k], goals[b])
+                    branch.restore(snap)
+                    student = score(branch, start, actions[b, t:t + k], goals[b])
+                    branch.forget(snap)
+                    won[b, t] = teacher > student
+                    if not won[b, t]:
+                        labels[b, t] = actions[b, t]
+                run.step(actions[b, t])
+    return labels, won
 
 
 def dagger_pairs(data: DaggerData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS) -> Any:
@@ -247,18 +311,21 @@ class DaggerTask:
     sim: Any
     threads: int | None
     zero_seeds: bool = False
+    verify: bool = False
 
 
 def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, model: Path, policy: Path, out: Path,
                every: int, workers: int, steps: int | None = None, iterations: int | None = None,
-               zero_seeds: bool = False) -> list[DaggerTask]:
+               zero_seeds: bool = False, verify: bool = False) -> list[DaggerTask]:
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
-    ``iterations`` (default: ``trajopt.iters_first``) and ``zero_seeds`` (:func:`label_states`)."""
+    ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
+    (:func:`verify_labels`, over ``trajopt.execute`` steps)."""
     t = cfg.trajopt
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
-                       t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds)
+                       t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds,
+                       verify)
             for n in names]
 
 
@@ -275,14 +342,15 @@ def label_designs(tasks: list[DaggerTask], workers: int, progress: bool = True) 
 
 
 def summarise(outs: list[dict[str, Any]]) -> dict[str, float]:
-    """Set figures of :func:`label_designs`' results: labels (and how many came from zero seeds), the student's
-    metric, |student - teacher| by quarter."""
+    """Set figures of :func:`label_designs`' results: labels (and how many came from zero seeds and, when
+    verified, how many kept the teacher's action), the student's metric, |student - teacher| by quarter."""
     metrics = [o["student_metric"] for o in outs if o["student_metric"] is not None]
     quarters = [_mean_finite(col) for col in np.array([o["disagreement_by_quarter"] for o in outs], float).T]
     return {"dagger_labels": sum(o["labels"] for o in outs),
             "dagger_student_metric": float(np.mean(metrics)) if metrics else float("nan"),
             "dagger_flipped": sum(o["flipped"] for o in outs),
             "dagger_zero_seed_labels": sum(o.get("zero_seed_labels", 0) for o in outs),
+            "dagger_teacher_labels": sum(o.get("teacher_labels", o["labels"]) for o in outs),
             **{f"dagger_disagreement_q{k + 1}": float(v) for k, v in enumerate(quarters)}}
 
 
@@ -309,18 +377,25 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     model.requires_grad_(False)
     policy, _ = load_checkpoint(task.policy, kind="policy")
     tic = time.perf_counter()
+    plans = np.full((*actions.shape[:2], min(WINDOW, task.horizon), design.num_joints), np.nan) if task.verify else None
     labels, zero_wins = label_states(states, actions, upright, task.goals,
                                      ddp_planner(model, design, task.horizon, DEFAULT_LIMITS.dt, task.gait_amplitude),
                                      policy_seeder(policy, model, design, task.horizon), task.iterations, task.every,
-                                     task.horizon, zero_seeds=task.zero_seeds)
+                                     task.horizon, zero_seeds=task.zero_seeds, plans=plans)
+    label_seconds = time.perf_counter() - tic
+    tic = time.perf_counter()
+    teacher_labels = int(np.isfinite(labels).all(-1).sum())
+    if plans is not None:
+        labels, won = verify_labels(design, actions, labels, plans, task.goals, task.sim)
+        teacher_labels = int(won.sum())
     data = DaggerData(design, states, actions, labels, upright, task.goals)
     save_dagger(data, task.out)
     gap = data.disagreement()
     quarter = np.array_split(np.arange(task.steps), 4)
     return {
         "design": task.design, "labels": int(data.labelled.sum()), "zero_seed_labels": zero_wins,
-        "seconds_drive": drive,
-        "seconds_label": time.perf_counter() - tic,
+        "teacher_labels": teacher_labels, "seconds_drive": drive, "seconds_label": label_seconds,
+        "seconds_verify": time.perf_counter() - tic if task.verify else 0.0,
         "student_metric": (float(np.mean([velocity_matching(states[b, :, :12], task.goals[b], DEFAULT_LIMITS.dt)
                                           for b in range(len(task.goals))]))
                            if task.steps >= WINDOW else None),  # the metric needs one 10-step window
@@ -344,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iterations", type=int, default=None, help="DDP iterations per label (default: iters_first)")
     ap.add_argument("--zero-seeds", action="store_true",
                     help="also plan every label from zero seeds and keep the plan of lower cost on the model")
+    ap.add_argument("--verify", action="store_true",
+                    help="check each label in PyBullet against the student's own actions and keep the better one")
     ap.add_argument("--designs", default=None, help="comma list (default: the run's training designs)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the goals")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the run's trajopt workers)")
@@ -358,18 +435,19 @@ def main(argv: list[str] | None = None) -> int:
     names = args.designs.split(",") if args.designs else list(cfg.designs)
     workers = default_workers(args.workers if args.workers is not None else cfg.trajopt.workers)
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
-                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds)
+                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, args.verify)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
     for o in outs:
         metric = "-" if o["student_metric"] is None else f"{o['student_metric']:.3f}"
-        print(f"{o['design']}: {o['labels']} labels, student {metric}, flipped {o['flipped']}, "
+        print(f"{o['design']}: {o['labels']} labels ({o['teacher_labels']} the teacher's), student {metric}, "
+              f"flipped {o['flipped']}, "
               f"|student - teacher| by quarter {' '.join(f'{v:.3f}' for v in o['disagreement_by_quarter'])}, "
-              f"label {o['seconds_label']:.0f} s", file=sys.stderr)
+              f"label {o['seconds_label']:.0f} s, verify {o['seconds_verify']:.0f} s", file=sys.stderr)
     summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
                "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
-               "zero_seeds": args.zero_seeds, "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
+               "zero_seeds": args.zero_seeds, "verify": args.verify, "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps({k: v for k, v in summary.items() if k.startswith("dagger_") or k == "seconds"}))

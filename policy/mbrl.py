@@ -259,7 +259,7 @@ class Loop:
         workers = default_workers(self.cfg.trajopt.workers)
         tasks = make_tasks(self.cfg, self.names, np.random.default_rng([self.cfg.seed, i, 20111]),
                            d.runs_per_design, self.model_path(i), student, self.dagger_path(i),
-                           d.every, workers, zero_seeds=d.zero_seeds)
+                           d.every, workers, zero_seeds=d.zero_seeds, verify=d.verify)
         self.dagger_path(i).mkdir(parents=True, exist_ok=True)
         outs = label_designs(tasks, workers, self.progress)
         return {**summarise(outs), **{f"dagger_student_metric_{o['design']}": o["student_metric"] for o in outs}}
@@ -524,7 +524,7 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "trajopt.start_states", "bc.steps", "bc.max_seconds", "bc.mirror", "bc.data_iterations",
                      "bc.keep_best",
                      "dagger.runs_per_design", "dagger.every", "dagger.repeat",
-                     "dagger.zero_seeds")
+                     "dagger.zero_seeds", "dagger.verify")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones

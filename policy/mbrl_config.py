@@ -316,6 +316,11 @@ class DaggerConfig:
     zero_seeds: bool = False
     """Also plan every label from zero seeds and keep whichever plan costs less on the model (twice the
     DDP work): the student's rollout alone can hold a plan in the student's local optimum."""
+    verify: bool = False
+    """Check every label in PyBullet (:func:`policy.dagger.verify_labels`): the teacher's plan and the
+    student's own actions each run ``trajopt.execute`` steps from the student's state, and the student's
+    action replaces the label where it got closer to the goal (a teacher on a learned model may plan worse
+    than the student it labels)."""
 
     def __post_init__(self) -> None:
         if self.runs_per_design < 0 or self.every < 1 or self.repeat < 1:

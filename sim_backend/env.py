@@ -42,7 +42,7 @@ import pybullet as p
 from modules_hw.design import Design
 from sim_backend.urdf import design_urdf_path, link_frictions, link_name, module_links
 
-__all__ = ["SimConfig", "StepResult", "ModularEnv", "SimError", "state_slices"]
+__all__ = ["SimConfig", "StepResult", "Snapshot", "ModularEnv", "SimError", "state_slices"]
 
 URDF_FLAGS = (
     p.URDF_USE_INERTIA_FROM_FILE
@@ -141,6 +141,16 @@ class StepResult:
     """The time limit was reached."""
     info: dict[str, Any] = field(default_factory=dict)
     """``torque``: applied joint torques [Nm] in joint order (last physics step)."""
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """A saved world of one :class:`ModularEnv` (:meth:`ModularEnv.snapshot`)."""
+
+    state_id: int
+    """PyBullet's id of the saved state (in that env's client)."""
+    steps: int
+    """Control steps since the reset when it was taken."""
 
 
 @dataclass(frozen=True)
@@ -463,6 +473,23 @@ class ModularEnv:
         n = self.num_joints
         self._teleport(full[:12], full[12 : 12 + n], full[12 + n : 12 + 2 * n])
         self._read()
+
+    def snapshot(self) -> Snapshot:
+        """The world as it is now (PyBullet's in-memory ``saveState``: poses, velocities and contacts), to go
+        back to with :meth:`restore`; free it with :meth:`forget`. A reset rebuilds the world and drops every
+        snapshot taken before it."""
+        return Snapshot(p.saveState(physicsClientId=self._client), self._steps)
+
+    def restore(self, snap: Snapshot) -> list[np.ndarray]:
+        """Go back to ``snap`` exactly (stepping on from it repeats what followed it); the per-module states."""
+        p.restoreState(stateId=snap.state_id, physicsClientId=self._client)
+        self._steps = snap.steps
+        self._read()
+        return self.module_states()
+
+    def forget(self, snap: Snapshot) -> None:
+        """Free a snapshot's memory in PyBullet."""
+        p.removeState(snap.state_id, physicsClientId=self._client)
 
     def _teleport(self, base: np.ndarray, q: np.ndarray, dq: np.ndarray) -> None:
         c, b = self._client, self.body_id

@@ -165,3 +165,50 @@ def test_merged_pairs_append_each_design_s_labels_repeat_times(car_runs, tmp_pat
     np.testing.assert_allclose(merged.u[5:11].numpy(), merged.u[11:17].numpy())
     with pytest.raises(ValueError, match="repeat must be at least 1"):
         with_dagger_pairs([mpc], [tmp_path], cfg, repeat=0)
+
+
+def test_a_snapshot_restores_the_world_and_the_clock() -> None:
+    from sim_backend.env import ModularEnv
+
+    with ModularEnv(CAR) as env:
+        env.reset(seed=0)
+        for _ in range(3):
+            env.step(np.full(CAR.num_joints, 0.5))
+        before, snap = env.flat_state().copy(), env.snapshot()
+        for _ in range(5):
+            env.step(np.ones(CAR.num_joints))
+        assert np.abs(env.flat_state() - before).max() > 1e-2 and env.time == pytest.approx(8 * env.dt)
+        states = env.restore(snap)
+        np.testing.assert_array_equal(np.concatenate(states), before)
+        assert env.time == pytest.approx(3 * env.dt)
+        env.forget(snap)
+
+
+def test_verify_keeps_a_label_only_where_the_teachers_plan_does_better_in_pybullet() -> None:
+    """The student stands still; at each labelled state the "teacher" plans every joint at full speed one way
+    or the other, which turns the car on the spot. Turning the goal's way beats standing still, turning the
+    other way loses and the student's own action stays."""
+    from policy.dagger import verify_labels
+
+    goals = np.array([[0.0, 0.0, 1.5], [0.0, 0.0, -1.5]])  # rad/s: about the turn rate of full speed
+    states, actions, upright = student_runs(CAR, lambda s, g: np.zeros(CAR.num_joints), goals, 12)
+    k, a = 4, CAR.num_joints
+    labels = np.full(actions.shape, np.nan)
+    plans = np.full((2, 12, k, a), np.nan)
+    ts = [1, 5, 9, 11]  # the last label's plan runs one step only (the run ends)
+    for b in range(2):
+        for j, t in enumerate(ts):
+            way = 1.0 if j % 2 == 0 else -1.0  # alternately full speed one way and the other
+            plans[b, t] = way
+            labels[b, t] = way
+    # which way the car turns with every joint at +1, measured here rather than assumed
+    with_plus = student_runs(CAR, lambda s, g: np.ones(a), goals[:1], 6)[0][0]
+    forward = float(np.sign(with_plus[-1, 5] - with_plus[0, 5]))
+    assert forward != 0
+    out, won = verify_labels(CAR, actions, labels, plans, goals)
+    for b in range(2):
+        for j, t in enumerate(ts):
+            toward = (1.0 if j % 2 == 0 else -1.0) * forward == np.sign(goals[b, 2])
+            assert won[b, t] == toward, (b, t)
+            np.testing.assert_array_equal(out[b, t], labels[b, t] if toward else actions[b, t])
+    assert won.sum() == 4 and np.isnan(out[np.isnan(labels)]).all()  # nothing else labelled

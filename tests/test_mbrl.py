@@ -573,6 +573,7 @@ BAD_CONFIGS = [
     ("[collect]\nperiodic_per_joint = -1\n", r"collect\.periodic_per_joint must be an integer >= 0, got -1"),
     ("[collect]\ngait_per_joint = 1.5\n", r"\[collect\]: gait_per_joint must be a int, got 1\.5"),
     ("[dagger]\nzero_seeds = 1\n", r"\[dagger\]: zero_seeds must be a bool, got 1"),
+    ("[dagger]\nverify = \"yes\"\n", r"\[dagger\]: verify must be a bool, got .yes."),
     ("[dagger]\nevery = 0\n", r"\[dagger\]: runs_per_design must be 0 \(off\) or more and every"),
     ("[model]\nnll_beta = 1.5\n", r"model\.nll_beta must lie in \[0, 1\], got 1\.5"),
     ("[bc]\ndata_iterations = -2\n", r"bc\.data_iterations must be 0 \(all\) or more, got -2"),
