@@ -221,7 +221,7 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     from policy.dagger import main as dagger
 
     assert dagger(["--run", str(run), "--model-iteration", "2", "--policy", str(run / "policy"), "--runs", "2",
-                   "--steps", "10", "--every", "3", "--workers", "1", "--zero-seeds", "--out",
+                   "--steps", "10", "--every", "3", "--workers", "1", "--zero-seeds", "--verify", "--out",
                    str(tmp_path / "dagger")]) == 0
     labels = load_dagger(tmp_path / "dagger" / "lnllnl.npz")
     assert labels.states.shape[:2] == (2, 11) and labels.labelled.sum() >= 2
@@ -230,6 +230,12 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert summary["dagger_labels"] == sum(d["labels"] for d in summary["designs"]) > 0
     assert all(-10 < d["student_metric"] <= 1 for d in summary["designs"])
     assert summary["zero_seeds"] and 0 <= summary["dagger_zero_seed_labels"] <= summary["dagger_labels"]
+    # checked in PyBullet: a label is the teacher's only where its plan did better, the student's action elsewhere
+    teacher = summary["dagger_teacher_labels"]
+    assert summary["verify"] and 0 <= teacher <= summary["dagger_labels"]
+    own = np.isclose(labels.labels, labels.actions, atol=1e-6).all(-1) & labels.labelled
+    assert int(own.sum()) >= int(labels.labelled.sum()) - sum(d["teacher_labels"] for d in summary["designs"]
+                                                              if d["design"] == "lnllnl")
     assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--dagger", str(tmp_path / "dagger"),
                      "--dagger-repeat", "2", "--out", str(tmp_path / "dag_policy"), "--quiet"]) == 0
     assert "with the DAgger labels of" in json.loads((tmp_path / "dag_policy" / "manifest.json").read_text())["note"]
