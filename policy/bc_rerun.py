@@ -13,7 +13,8 @@ policy of other widths (fresh; the manifest records them).
 The DAgger labels the loop made for those iterations (``[dagger]``) come along,
 as in the run's bc stage; ``--dagger DIR`` (repeatable) adds those of ``python -m policy.dagger``
 (``--dagger-repeat K``: each pair K times; the held-out pairs are drawn from the
-merged set, copies included).
+merged set, copies included); ``--dagger-only`` clones those labels alone, without
+the MPC runs (``[bc] mpc_runs = false``).
 ``--iteration 1,2,3`` clones the runs of those iterations together (the
 paper clones only the latest; with a few hundred runs per iteration the
 students overfit it). Writes the checkpoint to ``--out`` and prints its
@@ -32,10 +33,11 @@ from pathlib import Path
 import torch
 
 from modules_hw.catalog import DEFAULT_CATALOG
+from modules_hw.design import Design
 from policy import eval_report
 from policy.bc import train_bc
 from policy.checkpoint import load_checkpoint, save_checkpoint
-from policy.dagger import with_dagger_pairs
+from policy.dagger import labels_only_pairs, with_dagger_pairs
 from policy.mbrl import Loop, _evaluate
 from policy.mbrl_config import load_config
 from policy.policy_net import build_policy
@@ -70,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also clone the DAgger labels of this directory (python -m policy.dagger; repeatable)")
     ap.add_argument("--dagger-repeat", type=int, default=1,
                     help="append each DAgger pair this many times (oversampling; default 1)")
+    ap.add_argument("--dagger-only", action="store_true",
+                    help="clone the DAgger labels alone, not the MPC runs ([bc] mpc_runs = false)")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
@@ -93,9 +97,15 @@ def main(argv: list[str] | None = None) -> int:
     configure_torch(cfg.threads)
     loop = Loop(cfg, RunDir(args.run), progress=not args.quiet)
     its = args.iteration
-    data = loop.cloning_pairs(its)
-    if args.dagger:
-        data = with_dagger_pairs(data, args.dagger, cfg.bc, args.dagger_repeat)
+    if not args.dagger_only:
+        data = loop.cloning_pairs(its)
+        if args.dagger:
+            data = with_dagger_pairs(data, args.dagger, cfg.bc, args.dagger_repeat)
+    else:
+        dirs = [loop.dagger_path(k) for k in its if loop.run.done(f"dagger_{k}")] + list(args.dagger)
+        if not dirs:
+            ap.error("--dagger-only needs DAgger labels: give --dagger DIR or iterations with a dagger stage")
+        data = labels_only_pairs([Design.from_name(n) for n in loop.names], dirs, cfg.bc)
     seed = cfg.seed + its[-1] if args.seed is None else args.seed
     torch.manual_seed(seed)
     net = build_policy(DEFAULT_CATALOG, cfg.bc.gnn())
@@ -108,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             + (f", warm-started from {args.init}" if args.init else "")
             + (f", seed {seed}" if args.seed is not None else "")
             + (f", with the DAgger labels of {', '.join(map(str, args.dagger))} x{args.dagger_repeat}"
-               if args.dagger else ""))
+               if args.dagger else "")
+            + (", the DAgger labels alone (no MPC runs)" if args.dagger_only else ""))
     save_checkpoint(args.out, net, loop.policy_manifest(its[-1], note=note, cloned_iterations=list(its)))
     results = _evaluate(args.out, loop.names, cfg, not args.quiet)
     means = eval_report.set_means(results)

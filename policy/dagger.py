@@ -57,7 +57,7 @@ from policy.mbrl_config import BCConfig
 from policy.rundir import atomic_path
 
 __all__ = ["DaggerData", "DAGGER_FORMAT", "student_runs", "label_states", "verify_labels", "dagger_pairs", "save_dagger",
-           "load_dagger", "load_dagger_dir", "with_dagger_pairs",
+           "load_dagger", "load_dagger_dir", "with_dagger_pairs", "labels_only_pairs",
            "DaggerTask", "make_tasks", "label_designs", "summarise"]
 
 DAGGER_FORMAT = ("robotd-dagger", 1)
@@ -249,6 +249,23 @@ def with_dagger_pairs(data: list[Any], dirs: list[Path], cfg: BCConfig, repeat: 
         parts = [d, *extra]
         cat = lambda field: torch.cat([getattr(x, field) for x in parts])  # noqa: E731,B023
         out.append(BCData(d.design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), d.noise))
+    return out
+
+
+def labels_only_pairs(designs: list[Design], dirs: list[Path], cfg: BCConfig) -> list[Any]:
+    """The DAgger pairs of ``dirs`` alone, one :class:`policy.bc.BCData` per design (``[bc] mpc_runs = false``);
+    a design with no labels there is an error naming it."""
+    from policy.bc import BCData
+
+    out = []
+    for design in designs:
+        name = design.label()
+        parts = [dagger_pairs(load_dagger_dir(p, [name])[name], cfg) for p in dirs]
+        if not parts or not sum(len(x.u) for x in parts):
+            raise ValueError(f"no DAgger labels of {name} in {', '.join(map(str, dirs)) or 'no directory'}: "
+                             "cloning the labels alone needs some for every design")
+        cat = lambda field: torch.cat([getattr(x, field) for x in parts])  # noqa: E731,B023
+        out.append(BCData(design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), parts[0].noise))
     return out
 
 

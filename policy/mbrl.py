@@ -283,14 +283,17 @@ class Loop:
 
     def cloning_pairs(self, iterations: Iterable[int]) -> list[Any]:
         """Every design's behaviour-cloning pairs (:class:`policy.bc.BCData`) from the MPC runs of ``iterations``
-        and the DAgger labels of those of them that have a finished ``dagger`` stage (``dagger.repeat`` times)."""
+        and the DAgger labels of those of them that have a finished ``dagger`` stage (``dagger.repeat`` times);
+        with ``bc.mpc_runs`` off, the DAgger labels alone."""
         from policy.bc import bc_pairs
-        from policy.dagger import with_dagger_pairs
+        from policy.dagger import labels_only_pairs, with_dagger_pairs
 
         its = list(iterations)
+        labelled = [self.dagger_path(k) for k in its if self.run.done(f"dagger_{k}")]
+        if not self.cfg.bc.mpc_runs:
+            return labels_only_pairs([Design.from_name(n) for n in self.names], labelled, self.cfg.bc)
         pairs = [bc_pairs(TrajData.concat([load_trajdata(self.traj_path(k, n)) for k in its]), self.cfg.bc)
                  for n in self.names]
-        labelled = [self.dagger_path(k) for k in its if self.run.done(f"dagger_{k}")]
         return with_dagger_pairs(pairs, labelled, self.cfg.bc, self.cfg.dagger.repeat) if labelled else pairs
 
     def cloned_iterations(self, i: int) -> list[int]:
@@ -522,15 +525,15 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "collect.gait_per_joint",
                      "trajopt.runs_per_design", "trajopt.iters_first", "trajopt.iters_after",
                      "trajopt.start_states", "bc.steps", "bc.max_seconds", "bc.mirror", "bc.data_iterations",
-                     "bc.keep_best",
+                     "bc.keep_best", "bc.mpc_runs",
                      "dagger.runs_per_design", "dagger.every", "dagger.repeat",
                      "dagger.zero_seeds", "dagger.verify")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
-start; the cloning budget, whether it clones mirror pairs and how many iterations' runs it clones; whether and
-how much the student's states are relabelled; whether a cloning that scores lower than the best policy before
-it replaces it). The sizes
+start; the cloning budget, whether it clones mirror pairs, the MPC runs at all and how many iterations' runs
+it clones; whether and how much the student's states are relabelled and whether the labels are checked in the
+simulator; whether a cloning that scores lower than the best policy before it replaces it). The sizes
 of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")

@@ -280,6 +280,11 @@ class BCConfig:
     iteration seeds, starts, relabels and warm-starts from it. The paper: off (every cloning is its
     iteration's policy). On, a run that goes on from a policy better than its first teachers does not
     clone it away (docs/policy_report.md, "Going on from the shipped policy")."""
+    mpc_runs: bool = True
+    """Clone the MPC runs' pairs (the paper's data). False: the DAgger labels alone, e.g. labels checked in
+    the simulator (``dagger.verify``), so that a student better than its teacher's MPC runs learns only
+    from actions that did at least as well as its own; needs DAgger in every iteration
+    (``dagger.runs_per_design`` and ``init_policy``). Not the paper's."""
     noise_rpy: float = 2e-3
     """Measurement noise std on roll and pitch [rad]."""
     noise_ang_vel: float = 5e-3
@@ -378,6 +383,9 @@ class MBRLConfig:
             raise TrainConfigError("trajopt.execute must not exceed trajopt.horizon")
         if self.collect.policy_runs_per_design and not self.init_policy:
             raise TrainConfigError("collect.policy_runs_per_design needs a policy to drive: set init_policy")
+        if not self.bc.mpc_runs and not (self.dagger.runs_per_design and self.init_policy):
+            raise TrainConfigError("bc.mpc_runs = false clones the DAgger labels alone, so every iteration needs "
+                                   "them: set dagger.runs_per_design and init_policy")
         if self.trajopt.start_states not in START_STATES:
             raise TrainConfigError(f"trajopt.start_states must be one of {', '.join(START_STATES)}, "
                                    f"got {self.trajopt.start_states!r}")

@@ -212,3 +212,20 @@ def test_verify_keeps_a_label_only_where_the_teachers_plan_does_better_in_pybull
             assert won[b, t] == toward, (b, t)
             np.testing.assert_array_equal(out[b, t], labels[b, t] if toward else actions[b, t])
     assert won.sum() == 4 and np.isnan(out[np.isnan(labels)]).all()  # nothing else labelled
+
+
+def test_labels_alone_make_the_cloning_pairs_of_every_design(car_runs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from policy.dagger import labels_only_pairs
+
+    data = _data(car_runs)
+    for k in (1, 2):
+        save_dagger(data, tmp_path / f"d{k}" / "wnwwnw.npz")
+    alone = dagger_pairs(data, BCConfig())
+    (pairs,) = labels_only_pairs([CAR], [tmp_path / "d1", tmp_path / "d2"], BCConfig())
+    assert len(pairs.u) == 2 * len(alone.u) > 0 and float(pairs.tau_mask.sum()) == 0.0  # no torque labels
+    torch.testing.assert_close(pairs.inputs, torch.cat([alone.inputs, alone.inputs]))
+    torch.testing.assert_close(pairs.u, torch.cat([alone.u, alone.u]))
+    with pytest.raises(FileNotFoundError, match="no DAgger labels for lnllnl"):
+        labels_only_pairs([CAR, Design.from_name("lnllnl")], [tmp_path / "d1"], BCConfig())
+    with pytest.raises(ValueError, match="no DAgger labels of wnwwnw in no directory"):
+        labels_only_pairs([CAR], [], BCConfig())

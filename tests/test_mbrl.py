@@ -239,6 +239,9 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--dagger", str(tmp_path / "dagger"),
                      "--dagger-repeat", "2", "--out", str(tmp_path / "dag_policy"), "--quiet"]) == 0
     assert "with the DAgger labels of" in json.loads((tmp_path / "dag_policy" / "manifest.json").read_text())["note"]
+    assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--dagger", str(tmp_path / "dagger"),
+                     "--dagger-only", "--out", str(tmp_path / "dag_only"), "--quiet"]) == 0
+    assert "the DAgger labels alone" in json.loads((tmp_path / "dag_only" / "manifest.json").read_text())["note"]
     with pytest.raises(SystemExit):
         dagger(["--run", str(run), "--model-iteration", "7", "--policy", str(run / "policy"), "--out",
                 str(tmp_path / "bad")])
@@ -586,6 +589,8 @@ BAD_CONFIGS = [
     ("[trajopt]\nstart_states = 'policy'\n", r"trajopt\.start_states must be one of mpc, student, got 'policy'"),
     ("[collect]\npolicy_runs_per_design = 2\n", r"collect\.policy_runs_per_design needs a policy to drive: set "
                                                  r"init_policy"),
+    ("[bc]\nmpc_runs = false\n\n[dagger]\nruns_per_design = 4\n", r"bc\.mpc_runs = false clones the DAgger labels "
+                                                                   r"alone, .* set dagger\.runs_per_design and init_policy"),
     ("[collect]\npolicy_noise = -0.1\n", r"collect\.policy_noise must be >= 0, got -0\.1"),
     ("init_policy = 'nowhere'\n", r"init_policy 'nowhere' is not a checkpoint directory \(no .*nowhere"),
 ]
