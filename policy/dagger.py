@@ -25,9 +25,10 @@ teacher's actions are not executed, so there is no applied torque to
 label: DAgger pairs carry velocity set points only (their torque mask is 0).
 
 With ``--verify`` (``[dagger] verify``) each label is checked in PyBullet before it is kept: from the
-student's state, the teacher's plan and the student's own actions each run for ``trajopt.execute`` steps,
-and the label is the teacher's action only where its plan moved the body closer to the goal; elsewhere it is
-the action the student took (:func:`verify_labels`). A teacher on a learned model can then only pull the
+student's state, the teacher's plan and the student's own actions each run for one metric window (10 steps;
+fewer near the run's end or with a shorter horizon), and the label is the teacher's action only where its
+plan moved the body closer to the goal; elsewhere it is the action the student took (:func:`verify_labels`).
+A teacher on a learned model can then only pull the
 student toward actions that did better in the simulator.
 
 Writes ``OUT/NAME.npz`` per design (format ``robotd-dagger`` 1: not MPC
@@ -337,7 +338,7 @@ def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, 
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
     ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
-    (:func:`verify_labels`, over ``trajopt.execute`` steps)."""
+    (:func:`verify_labels`, over the metric's 10-step window)."""
     t = cfg.trajopt
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,

@@ -323,7 +323,7 @@ class DaggerConfig:
     DDP work): the student's rollout alone can hold a plan in the student's local optimum."""
     verify: bool = False
     """Check every label in PyBullet (:func:`policy.dagger.verify_labels`): the teacher's plan and the
-    student's own actions each run ``trajopt.execute`` steps from the student's state, and the student's
+    student's own actions each run the metric's 10-step window from the student's state, and the student's
     action replaces the label where it got closer to the goal (a teacher on a learned model may plan worse
     than the student it labels)."""
 
