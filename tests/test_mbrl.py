@@ -745,13 +745,17 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
         trajopt=replace(soft_config.trajopt, start_states="student"), dagger=DaggerConfig(runs_per_design=24),
         bc=replace(soft_config.bc, data_iterations=0, steps=6000, max_seconds=0.0, lr=0.0015, lr_final_factor=0.05,
                    keep_best=True))
+    from_policy = load_config(root / "cpu_soft_from_policy.toml")
+    assert load_config(root / "cpu_soft_from_policy_verify.toml") == replace(
+        from_policy, iterations=1, dagger=replace(from_policy.dagger, verify=True))
+    from_policy_names = ("cpu_soft_from_policy.toml", "cpu_soft_from_policy_verify.toml")
     assert all(load_config(p).init_policy == "" for p in root.glob("*.toml")
-               if p.name not in ("robot.example.toml", "cpu_soft_from_policy.toml"))  # from nothing everywhere else
+               if p.name not in ("robot.example.toml", *from_policy_names))  # from nothing everywhere else
     assert all(load_config(p).dagger == DaggerConfig() for p in root.glob("*.toml")
-               if p.name not in ("robot.example.toml", "cpu_soft10d.toml", "cpu_soft_from_policy.toml"))
+               if p.name not in ("robot.example.toml", "cpu_soft10d.toml", *from_policy_names))
     soft = [p.name for p in root.glob("*.toml")
             if p.name not in ("robot.example.toml", "cpu_soft.toml", "cpu_soft6.toml", "cpu_soft8.toml",
-                              "cpu_soft9s.toml", "cpu_soft10d.toml", "cpu_soft_from_policy.toml")
+                              "cpu_soft9s.toml", "cpu_soft10d.toml", *from_policy_names)
             and load_config(p).sim != SimSection()]
     assert not soft, soft
     # every config, its bases merged in and written out as one file (RUN/config.toml), loads to itself
