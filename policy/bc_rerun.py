@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.dagger:
             data = with_dagger_pairs(data, args.dagger, cfg.bc, args.dagger_repeat)
     else:
-        dirs = [loop.dagger_path(k) for k in its if loop.run.done(f"dagger_{k}")] + list(args.dagger)
+        dirs = loop.dagger_dirs(its) + list(args.dagger)
         if not dirs:
             ap.error("--dagger-only needs DAgger labels: give --dagger DIR or iterations with a dagger stage")
         data = labels_only_pairs([Design.from_name(n) for n in loop.names], dirs, cfg.bc)

@@ -239,25 +239,29 @@ def dagger_pairs(data: DaggerData, cfg: BCConfig, limits: GoalLimits = DEFAULT_L
 def with_dagger_pairs(data: list[Any], dirs: list[Path], cfg: BCConfig, repeat: int = 1) -> list[Any]:
     """``data`` (one :class:`policy.bc.BCData` per design) with the DAgger pairs of ``dirs`` appended per design,
     each ``repeat`` times (oversampled: every step samples a design's pairs uniformly)."""
-    from policy.bc import BCData
-
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
     out = []
     for d in data:
         name = d.design.label()
         extra = [dagger_pairs(load_dagger_dir(p, [name])[name], cfg) for p in dirs] * repeat
-        parts = [d, *extra]
-        cat = lambda field: torch.cat([getattr(x, field) for x in parts])  # noqa: E731,B023
-        out.append(BCData(d.design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), d.noise))
+        out.append(_concat_pairs([d, *extra]))
     return out
+
+
+def _concat_pairs(parts: list[Any]) -> Any:
+    """One design's :class:`policy.bc.BCData` parts as one (the first part's design and noise)."""
+    from policy.bc import BCData
+
+    def cat(field: str) -> torch.Tensor:
+        return torch.cat([getattr(x, field) for x in parts])
+
+    return BCData(parts[0].design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), parts[0].noise)
 
 
 def labels_only_pairs(designs: list[Design], dirs: list[Path], cfg: BCConfig) -> list[Any]:
     """The DAgger pairs of ``dirs`` alone, one :class:`policy.bc.BCData` per design (``[bc] mpc_runs = false``);
     a design with no labels there is an error naming it."""
-    from policy.bc import BCData
-
     out = []
     for design in designs:
         name = design.label()
@@ -265,8 +269,7 @@ def labels_only_pairs(designs: list[Design], dirs: list[Path], cfg: BCConfig) ->
         if not parts or not sum(len(x.u) for x in parts):
             raise ValueError(f"no DAgger labels of {name} in {', '.join(map(str, dirs)) or 'no directory'}: "
                              "cloning the labels alone needs some for every design")
-        cat = lambda field: torch.cat([getattr(x, field) for x in parts])  # noqa: E731,B023
-        out.append(BCData(design, cat("inputs"), cat("u"), cat("tau"), cat("tau_mask"), parts[0].noise))
+        out.append(_concat_pairs(parts))
     return out
 
 

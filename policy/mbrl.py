@@ -281,6 +281,10 @@ class Loop:
                 "bc_val_u_mse": result.val_u_mse, "pairs": result.pairs, "bc_steps": result.steps,
                 "bc_first_iteration": its[0]}
 
+    def dagger_dirs(self, iterations: Iterable[int]) -> list[Path]:
+        """The label directories of those of ``iterations`` whose ``dagger`` stage has finished."""
+        return [self.dagger_path(k) for k in iterations if self.run.done(f"dagger_{k}")]
+
     def cloning_pairs(self, iterations: Iterable[int]) -> list[Any]:
         """Every design's behaviour-cloning pairs (:class:`policy.bc.BCData`) from the MPC runs of ``iterations``
         and the DAgger labels of those of them that have a finished ``dagger`` stage (``dagger.repeat`` times);
@@ -289,7 +293,7 @@ class Loop:
         from policy.dagger import labels_only_pairs, with_dagger_pairs
 
         its = list(iterations)
-        labelled = [self.dagger_path(k) for k in its if self.run.done(f"dagger_{k}")]
+        labelled = self.dagger_dirs(its)
         if not self.cfg.bc.mpc_runs:
             return labels_only_pairs([Design.from_name(n) for n in self.names], labelled, self.cfg.bc)
         pairs = [bc_pairs(TrajData.concat([load_trajdata(self.traj_path(k, n)) for k in its]), self.cfg.bc)
