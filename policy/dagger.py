@@ -29,7 +29,8 @@ student's state, the teacher's plan and the student's own actions each run for o
 fewer near the run's end or with a shorter horizon), and the label is the teacher's action only where its
 plan moved the body closer to the goal; elsewhere it is the action the student took (:func:`verify_labels`).
 A teacher on a learned model can then only pull the
-student toward actions that did better in the simulator.
+student toward actions that did better in the simulator. With ``--zero-seeds`` as well, both plans run
+there, and the better of the two (if it beats the student) gives the label, not the one of lower model cost.
 
 Writes ``OUT/NAME.npz`` per design (format ``robotd-dagger`` 1: not MPC
 data, so the model refit never reads it) and ``OUT/summary.json``;
@@ -132,6 +133,8 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
     batches of at most ``chunk``. With ``zero_seeds`` every state is planned from zero seeds as well and
     the plan of lower cost on the model gives the label. ``plans`` (``[N, T, K, A]``, K at most the horizon),
     when given, receives the first K actions of each label's plan (the label first; untouched elsewhere).
+    ``plans`` may instead be ``[N, T, 2, K, A]`` with ``zero_seeds``: both plans, the student-seeded one first,
+    so that :func:`verify_labels` can let the simulator choose between them rather than the model's cost.
     """
     n, steps, a = actions.shape
     labels = np.full((n, steps, a), np.nan)
@@ -151,41 +154,55 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
         u_prev = torch.as_tensor(actions[bs, tt - 1], dtype=torch.float32)
         t0 = torch.as_tensor(tt * limits.dt, dtype=torch.float32)
         controls, cost = plan(x0, g, seeds, u_prev, iterations, t0)
-        controls = controls.detach()
+        controls = seeded = controls.detach()
         if zero_seeds and seed_fn is not None:  # without a seeder the first plan was from zeros already
             controls0, cost0 = plan(x0, g, torch.zeros_like(seeds), u_prev, iterations, t0)
+            controls0 = controls0.detach()
             better = (cost0 < cost).detach()
-            controls = torch.where(better[None, :, None], controls0.detach(), controls)
+            controls = torch.where(better[None, :, None], controls0, controls)
             zero_wins += int(better.sum())
         labels[bs, tt] = controls[0].clamp(-1, 1).double().numpy()
         if plans is not None:
-            plans[bs, tt] = controls[:plans.shape[2]].clamp(-1, 1).transpose(0, 1).double().numpy()
+            k = plans.shape[-2]
+
+            def first(c: torch.Tensor, k: int = k) -> np.ndarray:
+                return c[:k].clamp(-1, 1).transpose(0, 1).double().numpy()
+            if plans.ndim == 5:
+                if not (zero_seeds and seed_fn is not None and plans.shape[2] == 2):
+                    raise ValueError("plans of shape [N, T, 2, K, A] need zero_seeds and a seeder (both plans)")
+                plans[bs, tt, 0], plans[bs, tt, 1] = first(seeded), first(controls0)
+            else:
+                plans[bs, tt] = first(controls)
     return labels, zero_wins
 
 
 def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans: np.ndarray,
                   goal_velocities: np.ndarray, sim: Any = None, dt: float = DEFAULT_LIMITS.dt,
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Check each label in the simulator: ``(labels, teacher_won)``, each label kept where the teacher's
+    """Check each label in the simulator: ``(labels, winner)``, each label kept where the teacher's
     plan does better than the student there and replaced by the student's own action elsewhere.
 
     A teacher on a learned model may plan worse than the student it labels does; its label then pulls the
     student down (docs/policy_report.md). So from the state the student was in at step t, PyBullet runs the
-    teacher's first K planned actions (``plans[b, t]``, K = ``plans.shape[2]``, fewer near the run's end) and,
+    teacher's first K planned actions (``plans[b, t]``, K = ``plans.shape[-2]``, fewer near the run's end) and,
     from the same state, the K actions the student applied there; whichever moves the body closer to the
     goal's displacement over those steps (the metric's window score, :func:`policy.evaluate.window_scores`;
-    a flip scores -inf) gives the label. The student's run is replayed exactly from the same rest pose
-    (PyBullet is deterministic) in one world; a second world is set to its state at t (body pose and twist,
-    joints) and both branches start from a snapshot of that. ``teacher_won``: ``[N, T]`` (False where not
-    labelled).
+    a flip scores -inf) gives the label. ``plans`` may hold C candidate plans per state (``[N, T, C, K, A]``,
+    e.g. the student-seeded and the zero-seeded one of :func:`label_states`): each runs, and the label is
+    the first action of the best one where it beats the student. The student's run is replayed exactly from
+    the same rest pose (PyBullet is deterministic) in one world; a second world is set to its state at t
+    (body pose and twist, joints) and every branch starts from a snapshot of that. ``winner``: ``[N, T]``
+    ints, c (1-based) where candidate c gave the label, 0 where the student's action did or nothing was
+    labelled (with one candidate, 1 exactly where the teacher's plan won).
     """
     from policy.evaluate import window_displacements, window_scores
     from sim_backend.env import ModularEnv
 
     labels = np.array(labels, float)
+    candidates = plans if plans.ndim == 5 else plans[:, :, None]
     n, steps, _ = actions.shape
-    won = np.zeros((n, steps), bool)
-    k_max = plans.shape[2]
+    winner = np.zeros((n, steps), np.int64)
+    k_max = candidates.shape[3]
     goals = np.asarray(goal_velocities, float)
 
     def score(env: ModularEnv, start: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
@@ -207,15 +224,18 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
                     k = min(k_max, steps - t)
                     branch.set_state(run.module_states())
                     start, snap = branch.base_state(), branch.snapshot()
-                    teacher = score(branch, start, plans[b, t, :k], goals[b])
-                    branch.restore(snap)
-                    student = score(branch, start, actions[b, t:t + k], goals[b])
+                    best = score(branch, start, actions[b, t:t + k], goals[b])  # the student's own
+                    for c, plan in enumerate(candidates[b, t]):
+                        if not np.isfinite(plan[:k]).all():
+                            continue
+                        branch.restore(snap)
+                        teacher = score(branch, start, plan[:k], goals[b])
+                        if teacher > best:
+                            best, winner[b, t] = teacher, c + 1
                     branch.forget(snap)
-                    won[b, t] = teacher > student
-                    if not won[b, t]:
-                        labels[b, t] = actions[b, t]
+                    labels[b, t] = actions[b, t] if winner[b, t] == 0 else candidates[b, t, winner[b, t] - 1, 0]
                 run.step(actions[b, t])
-    return labels, won
+    return labels, winner
 
 
 def dagger_pairs(data: DaggerData, cfg: BCConfig, limits: GoalLimits = DEFAULT_LIMITS) -> Any:
@@ -398,7 +418,9 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     model.requires_grad_(False)
     policy, _ = load_checkpoint(task.policy, kind="policy")
     tic = time.perf_counter()
-    plans = np.full((*actions.shape[:2], min(WINDOW, task.horizon), design.num_joints), np.nan) if task.verify else None
+    both = (2,) if task.zero_seeds else ()  # with zero seeds the simulator chooses between the two plans
+    plans = (np.full((*actions.shape[:2], *both, min(WINDOW, task.horizon), design.num_joints), np.nan)
+             if task.verify else None)
     labels, zero_wins = label_states(states, actions, upright, task.goals,
                                      ddp_planner(model, design, task.horizon, DEFAULT_LIMITS.dt, task.gait_amplitude),
                                      policy_seeder(policy, model, design, task.horizon), task.iterations, task.every,
@@ -407,8 +429,9 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     tic = time.perf_counter()
     teacher_labels = int(np.isfinite(labels).all(-1).sum())
     if plans is not None:
-        labels, won = verify_labels(design, actions, labels, plans, task.goals, task.sim)
-        teacher_labels = int(won.sum())
+        labels, winner = verify_labels(design, actions, labels, plans, task.goals, task.sim)
+        teacher_labels = int((winner > 0).sum())
+        zero_wins = int((winner == 2).sum())  # with zero seeds, the labels the zero-seeded plan gave
     data = DaggerData(design, states, actions, labels, upright, task.goals)
     save_dagger(data, task.out)
     gap = data.disagreement()

@@ -320,7 +320,8 @@ class DaggerConfig:
     """Each label is cloned this many times (oversampled beside the MPC runs' pairs)."""
     zero_seeds: bool = False
     """Also plan every label from zero seeds and keep whichever plan costs less on the model (twice the
-    DDP work): the student's rollout alone can hold a plan in the student's local optimum."""
+    DDP work): the student's rollout alone can hold a plan in the student's local optimum. With ``verify``
+    the simulator chooses between the two plans (and the student's own actions) instead of the model's cost."""
     verify: bool = False
     """Check every label in PyBullet (:func:`policy.dagger.verify_labels`): the teacher's plan and the
     student's own actions each run the metric's 10-step window from the student's state, and the student's

@@ -107,6 +107,15 @@ def test_zero_seeds_plan_every_state_twice_and_keep_the_cheaper_plan(car_runs) -
     np.testing.assert_allclose(labels[expect_zero], 0.0)
     np.testing.assert_allclose(labels[labelled & ~expect_zero], 0.7, rtol=1e-6)
     assert zero_wins == int(expect_zero.sum()) > 0 and zero_wins < int(labelled.sum())
+    # for verify_labels, both plans kept per state, the student-seeded one first, whichever the model preferred
+    both = np.full((*actions.shape[:2], 2, 3, a), np.nan)
+    label_states(states, actions, upright, goals, plan, seed_fn, iterations=3, every=2, horizon=5,
+                 zero_seeds=True, plans=both)
+    np.testing.assert_allclose(both[labelled][:, 0], 0.7, rtol=1e-6)
+    np.testing.assert_allclose(both[labelled][:, 1], 0.0)
+    assert np.isnan(both[~labelled]).all()
+    with pytest.raises(ValueError, match="zero_seeds"):
+        label_states(states, actions, upright, goals, plan, seed_fn, iterations=3, every=2, horizon=5, plans=both)
 
 
 def _data(car_runs, every: int = 2) -> DaggerData:  # type: ignore[no-untyped-def]
@@ -212,6 +221,20 @@ def test_verify_keeps_a_label_only_where_the_teachers_plan_does_better_in_pybull
             assert won[b, t] == toward, (b, t)
             np.testing.assert_array_equal(out[b, t], labels[b, t] if toward else actions[b, t])
     assert won.sum() == 4 and np.isnan(out[np.isnan(labels)]).all()  # nothing else labelled
+    # two candidate plans per state (as with zero seeds): full speed one way and the other; the simulator
+    # picks the one that turns toward the goal, whatever order they come in
+    both = np.full((2, 12, 2, k, a), np.nan)
+    for j, t in enumerate(ts):
+        way = 1.0 if j % 2 == 0 else -1.0
+        both[:, t, 0], both[:, t, 1] = way, -way
+    out2, winner = verify_labels(CAR, actions, labels, both, goals)
+    for b in range(2):
+        for j, t in enumerate(ts):
+            way = 1.0 if j % 2 == 0 else -1.0
+            pick = 1 if way * forward == np.sign(goals[b, 2]) else 2
+            assert winner[b, t] == pick, (b, t)
+            np.testing.assert_array_equal(out2[b, t], both[b, t, pick - 1, 0])
+    assert (winner > 0).sum() == 8 and np.isnan(out2[np.isnan(labels)]).all()
 
 
 def test_labels_alone_make_the_cloning_pairs_of_every_design(car_runs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

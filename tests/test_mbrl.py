@@ -233,6 +233,7 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     # checked in PyBullet: a label is the teacher's only where its plan did better, the student's action elsewhere
     teacher = summary["dagger_teacher_labels"]
     assert summary["verify"] and 0 <= teacher <= summary["dagger_labels"]
+    assert summary["dagger_zero_seed_labels"] <= teacher  # with verify, the zero-seeded plan's wins in PyBullet
     own = np.isclose(labels.labels, labels.actions, atol=1e-6).all(-1) & labels.labelled
     assert int(own.sum()) >= int(labels.labelled.sum()) - sum(d["teacher_labels"] for d in summary["designs"]
                                                               if d["design"] == "lnllnl")
