@@ -315,45 +315,62 @@ class Loop:
 
     def evaluate(self, i: int) -> dict[str, Any]:
         """Evaluate iteration ``i``'s cloning; with ``bc.keep_best``, keep the best policy before it if that
-        scored higher (:meth:`best_before`)."""
+        scored higher (:meth:`best_before`; on :func:`selection_figure`)."""
         cloned = self.cloned_path(i) if self.cloned_path(i).exists() else self.policy_path(i)  # a rerun: moved
-        results = _evaluate(cloned, design_set(self.cfg.eval.designs), self.cfg, self.progress)
-        eval_report.write_all(results, self.it_dir(i) / "eval")
-        means = eval_report.set_means(results)
+        figures = self.figures(cloned, self.it_dir(i) / "eval")
         kept: dict[str, Any] = {}
         best = self.best_before(i) if self.cfg.bc.keep_best else None
         if best is not None:
             j, before = best
-            kept = {"kept_best": int(before["all"] > means["all"]), **{f"cloned_metric_{k}": v for k, v in means.items()}}
+            kept = {"kept_best": int(selection_figure(before) > selection_figure(figures)),
+                    **{"cloned_" + k.removeprefix("policy_"): v for k, v in figures.items()}}
             if kept["kept_best"]:
-                self.keep(i, j, before["all"], means["all"])
+                self.keep(i, j, before["policy_metric_all"], figures["policy_metric_all"])
                 kept["kept_iteration"] = j
-                means = before
+                figures = before
         row: dict[str, Any] = {"iteration": i}
         for stage in (f"model_{i}", f"trajopt_{i}", f"dagger_{i}", f"bc_{i}"):
             if not self.run.done(stage):
                 continue  # a dagger stage the config does not run
             row.update({k: v for k, v in self.run.summary(stage).items() if isinstance(v, int | float)})
-        row.update({f"policy_metric_{k}": v for k, v in means.items()})
+        row.update(figures)
         row.update(kept)
         self.run.append_metrics(row)
-        return {**{f"policy_metric_{k}": v for k, v in means.items()}, **kept}
+        return {**figures, **kept}
 
     def evaluate_init(self) -> dict[str, Any]:
         """Stage ``eval_0`` (``bc.keep_best`` with an ``init_policy``): the init policy's evaluation, the first
         policy later clonings must beat (its report in ``RUN/eval_init``)."""
-        results = _evaluate(Path(self.cfg.init_policy), design_set(self.cfg.eval.designs), self.cfg, self.progress)
-        eval_report.write_all(results, self.run.path / "eval_init")
-        return {f"policy_metric_{k}": v for k, v in eval_report.set_means(results).items()}
+        return self.figures(Path(self.cfg.init_policy), self.run.path / "eval_init")
+
+    def figures(self, policy: Path, out: Path) -> dict[str, float]:
+        """``policy``'s figures on the per-iteration designs, its report written to ``out``:
+        ``policy_metric_<set>``, the paper's test from rest, and with ``eval.start_noise_seeds`` N > 0
+        ``policy_noise_metric_<set>``, the mean of N evaluations from perturbed rest poses (seeds 0, 6, ...),
+        and ``policy_select_<set>``, the mean over all 1 + N start sets (what :func:`selection_figure` takes)."""
+        names = design_set(self.cfg.eval.designs)
+        results = _evaluate(policy, names, self.cfg, self.progress)
+        eval_report.write_all(results, out)
+        figures = {f"policy_metric_{k}": v for k, v in eval_report.set_means(results).items()}
+        n = self.cfg.eval.start_noise_seeds
+        if n:
+            noisy = [eval_report.set_means(_evaluate(policy, names, self.cfg, self.progress, start_seed=6 * k))
+                     for k in range(n)]
+            for key, rest in list(figures.items()):
+                s = key.removeprefix("policy_metric_")
+                values = [m[s] for m in noisy]
+                figures[f"policy_noise_metric_{s}"] = float(np.mean(values))
+                figures[f"policy_select_{s}"] = float((rest + sum(values)) / (1 + n))
+        return figures
 
     def best_before(self, i: int) -> tuple[int, dict[str, float]] | None:
-        """The best-scoring policy before iteration ``i``'s cloning, as (iteration, set means), 0 for the init
-        policy: of the evaluated ones, the init policy (stage ``eval_0``) and iterations 1 to ``i - 1``
-        (the first of equals). None when there is none (iteration 1 of a run from nothing)."""
+        """The best-scoring policy before iteration ``i``'s cloning, as (iteration, its ``policy_*`` figures of
+        :meth:`figures`), 0 for the init policy: of the evaluated ones, the init policy (stage ``eval_0``) and
+        iterations 1 to ``i - 1`` (the first of equals, on :func:`selection_figure`). None when there is none
+        (iteration 1 of a run from nothing)."""
         scored = [(j, self.run.summary(f"eval_{j}")) for j in range(i) if self.run.done(f"eval_{j}")]
-        means = [(j, {k.removeprefix("policy_metric_"): float(v) for k, v in s.items() if k.startswith("policy_metric_")})
-                 for j, s in scored]
-        return max(means, key=lambda m: m[1]["all"]) if means else None
+        figures = [(j, {k: float(v) for k, v in s.items() if k.startswith("policy_")}) for j, s in scored]
+        return max(figures, key=lambda f: selection_figure(f[1])) if figures else None
 
     def keep(self, i: int, j: int, metric: float, cloned_metric: float) -> None:
         """Make iteration ``i``'s policy a copy of iteration ``j``'s (0: the init policy), with a ``kept`` entry in
@@ -420,18 +437,27 @@ def _run_scores(data: TrajData) -> list[float]:
     return [velocity_matching(data.states[b, :, :12], data.goals[b], data.dt) for b in range(len(data))]
 
 
-def _evaluate(policy: Path, names: list[str], cfg: MBRLConfig, progress: bool) -> list[Any]:
-    settings = EvalSettings(windows=cfg.eval.windows, seed=cfg.seed, sim=cfg.sim.world())
+def _evaluate(policy: Path, names: list[str], cfg: MBRLConfig, progress: bool,
+              start_seed: int | None = None) -> list[Any]:
+    """The test goals on ``names``: from the settled rest pose, or from perturbed ones drawn from ``start_seed``."""
+    settings = EvalSettings(windows=cfg.eval.windows, start_noise=start_seed is not None, seed=start_seed or 0,
+                            sim=cfg.sim.world())
     return evaluate_designs(names, CheckpointPolicy(policy), settings, default_workers(cfg.eval.workers), progress)
 
 
+def selection_figure(figures: dict[str, Any]) -> float:
+    """What ``bc.keep_best`` and the export compare of an evaluation stage's figures: the mean over all start
+    sets (``policy_select_all``) with ``eval.start_noise_seeds``, the from-rest metric otherwise."""
+    return float(figures.get("policy_select_all", figures["policy_metric_all"]))
+
+
 def best_iteration(run: RunDir, iterations: int) -> int:
-    """The finished iteration whose policy scored best on the per-iteration designs."""
+    """The finished iteration whose policy scored best on the per-iteration designs (:func:`selection_figure`)."""
     scores = {}
     for i in range(1, iterations + 1):
         if run.done(f"eval_{i}"):
             s = run.summary(f"eval_{i}")
-            scores[i] = s.get("policy_metric_all", -np.inf)
+            scores[i] = selection_figure(s) if "policy_metric_all" in s else -np.inf
     if not scores:
         raise TrainConfigError(f"{run.path}: no iteration has finished its evaluation yet; nothing to export")
     return max(scores, key=lambda k: scores[k])

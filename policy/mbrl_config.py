@@ -346,6 +346,17 @@ class EvalConfig:
     """10-step metric windows per test goal."""
     workers: int = 0
     """Worker processes (0: all cores)."""
+    start_noise_seeds: int = 0
+    """Not in the paper: each iteration's evaluation also runs the test goals from this many perturbed rest
+    poses (``robotd eval --start-noise``, seeds 0, 6, 12, ...: no start drawn twice), and ``bc.keep_best``
+    and the exported iteration are chosen on the mean over all 1 + N start sets instead of the six runs from
+    rest alone, whose figure moves by 0.02 between clonings of the same quality (docs/policy_report.md). 0:
+    the from-rest metric alone. Fixed for a run's life: every evaluation it compares must have the same."""
+
+    def __post_init__(self) -> None:
+        if self.windows < 1 or self.workers < 0 or self.start_noise_seeds < 0:
+            raise TrainConfigError(f"[eval]: windows must be at least 1 and workers and start_noise_seeds 0 or "
+                                   f"more, got {self.windows!r}, {self.workers!r}, {self.start_noise_seeds!r}")
 
 
 @dataclass(frozen=True)

@@ -472,6 +472,52 @@ def test_keep_best_keeps_the_best_policy_so_far_when_the_cloning_scores_lower(
         is None
 
 
+def test_keep_best_with_start_noise_seeds_compares_the_mean_over_every_start_set(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    import policy.mbrl as mbrl
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import make_manifest, save_checkpoint
+    from policy.evaluate import DesignResult
+    from policy.policy_net import build_policy
+    from policy.rundir import RunDir
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY + "start_noise_seeds = 2\n"))  # TINY ends in [eval]
+    assert cfg.eval.start_noise_seeds == 2
+    for k, name in enumerate(("init", "run/iter1/policy")):
+        torch.manual_seed(k)
+        save_checkpoint(tmp_path / name, build_policy(DEFAULT_CATALOG, cfg.bc.gnn()),
+                        make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(), dt=1 / 12, trained=True,
+                                      note=name))
+    # from rest the init policy is ahead (0.65 against 0.62); from perturbed starts the cloning is (0.6 / 0.5)
+    scores = {("init", None): 0.65, ("init", 0): 0.5, ("init", 6): 0.5,
+              ("run/iter1/policy", None): 0.62, ("run/iter1/policy", 0): 0.58, ("run/iter1/policy", 6): 0.62}
+    seen = []
+
+    def fake_evaluate(path: Path, names: list[str], *_: object, start_seed: int | None = None) -> list[DesignResult]:
+        seen.append((str(path.relative_to(tmp_path)), start_seed))
+        return [DesignResult(n, (scores[seen[-1]],) * 6, 0) for n in names]
+
+    monkeypatch.setattr(mbrl, "_evaluate", fake_evaluate)
+    run = RunDir(tmp_path / "run")
+    loop = mbrl.Loop(replace(cfg, init_policy=str(tmp_path / "init"), bc=replace(cfg.bc, keep_best=True)), run,
+                     progress=False)
+    init = run.run_stage("eval_0", loop.evaluate_init)
+    assert [s for _, s in seen] == [None, 0, 6]  # from rest, then two start draws that share no start
+    assert init["policy_metric_all"] == 0.65 and init["policy_noise_metric_all"] == pytest.approx(0.5)
+    assert init["policy_select_all"] == pytest.approx((0.65 + 0.5 + 0.5) / 3)
+    first = run.run_stage("eval_1", lambda: loop.evaluate(1))
+    assert first["kept_best"] == 0 and first["policy_metric_all"] == 0.62  # the cloning stays
+    assert first["policy_select_all"] == pytest.approx((0.62 + 0.58 + 0.62) / 3)
+    assert first["cloned_select_all"] == first["policy_select_all"] and not loop.cloned_path(1).exists()
+    assert mbrl.best_iteration(run, 1) == 1
+    # the from-rest figure alone would have kept the init policy
+    assert mbrl.selection_figure({"policy_metric_all": 0.62}) < mbrl.selection_figure({"policy_metric_all": 0.65})
+    row = next(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    assert float(row["policy_noise_metric_all"]) == pytest.approx(0.6) and row["kept_best"] == "0"
+
+
 def test_an_extensions_changes_apply_from_the_first_stage_they_govern_not_run_yet(tmp_path: Path) -> None:
     from policy.mbrl import changes_by_first_iteration
     from policy.rundir import RunDir
@@ -507,7 +553,7 @@ def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
                     .replace("workers = 1\n", "workers = 1\npolicy_runs_per_design = 2\n", 1)
                     .replace("[trajopt]\n", '[trajopt]\nstart_states = "student"\n')
                     .replace("[bc]\n", "[bc]\nkeep_best = true\n")
-                    + "\n[dagger]\nruns_per_design = 2\n")
+                    + "start_noise_seeds = 1\n\n[dagger]\nruns_per_design = 2\n")  # TINY ends in [eval]
     run = tmp_path / "run"
     assert run_from_config(config, run) == 0
     assert json.loads((run / "config.json").read_text())["init_policy"] == str((tmp_path / "init").resolve())
@@ -529,11 +575,16 @@ def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
     # iteration 1 has a DAgger stage (iteration 1 of a run from nothing has no student to relabel)
     labelled = load_dagger(run / "iter1" / "dagger" / "wnwwnw.npz")
     assert labelled.states.shape[0] == 2 and labelled.labelled.sum() > 0
-    # keep_best: the init policy was evaluated (eval_0) and the better of it and the cloning is iteration 1's
-    init_metric = json.loads((run / "stages" / "eval_0.json").read_text())["summary"]["policy_metric_all"]
+    # keep_best: the init policy was evaluated (eval_0) and the better of it and the cloning is iteration 1's,
+    # compared on the mean of the from-rest metric and one evaluation from perturbed starts
+    eval_0 = json.loads((run / "stages" / "eval_0.json").read_text())["summary"]
+    init_metric, init_select = eval_0["policy_metric_all"], eval_0["policy_select_all"]
+    assert init_select == pytest.approx((init_metric + eval_0["policy_noise_metric_all"]) / 2)
+    assert eval_0["policy_noise_metric_all"] != init_metric  # other starts, other runs
     eval_1 = json.loads((run / "stages" / "eval_1.json").read_text())["summary"]
-    assert eval_1["kept_best"] == int(init_metric > eval_1["cloned_metric_all"])
-    assert eval_1["policy_metric_all"] == max(init_metric, eval_1["cloned_metric_all"])
+    assert eval_1["kept_best"] == int(init_select > eval_1["cloned_select_all"])
+    assert eval_1["policy_select_all"] == max(init_select, eval_1["cloned_select_all"])
+    assert eval_1["policy_metric_all"] == (init_metric if eval_1["kept_best"] else eval_1["cloned_metric_all"])
     assert (run / "iter1" / "policy_cloned").exists() == bool(eval_1["kept_best"])
     # the cloning went on from the init policy: 20 small steps leave it far nearer it than a fresh network
     cloning = "policy_cloned" if eval_1["kept_best"] else "policy"
@@ -584,6 +635,7 @@ BAD_CONFIGS = [
     ("[collect]\ngait_per_joint = 1.5\n", r"\[collect\]: gait_per_joint must be a int, got 1\.5"),
     ("[dagger]\nzero_seeds = 1\n", r"\[dagger\]: zero_seeds must be a bool, got 1"),
     ("[dagger]\nverify = \"yes\"\n", r"\[dagger\]: verify must be a bool, got .yes."),
+    ("[eval]\nstart_noise_seeds = -1\n", r"\[eval\]: .*start_noise_seeds 0 or more, got 4, 0, -1"),
     ("[dagger]\nevery = 0\n", r"\[dagger\]: runs_per_design must be 0 \(off\) or more and every"),
     ("[model]\nnll_beta = 1.5\n", r"model\.nll_beta must lie in \[0, 1\], got 1\.5"),
     ("[bc]\ndata_iterations = -2\n", r"bc\.data_iterations must be 0 \(all\) or more, got -2"),
