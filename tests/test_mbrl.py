@@ -801,7 +801,12 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     from_policy = load_config(root / "cpu_soft_from_policy.toml")
     assert load_config(root / "cpu_soft_from_policy_verify.toml") == replace(
         from_policy, iterations=1, dagger=replace(from_policy.dagger, verify=True))
-    from_policy_names = ("cpu_soft_from_policy.toml", "cpu_soft_from_policy_verify.toml")
+    verify = load_config(root / "cpu_soft_from_policy_verify.toml")
+    assert load_config(root / "cpu_soft_from_policy_verify_more.toml") == replace(
+        verify, iterations=4, dagger=replace(verify.dagger, zero_seeds=True),
+        bc=replace(verify.bc, mpc_runs=False, steps=1000))
+    from_policy_names = ("cpu_soft_from_policy.toml", "cpu_soft_from_policy_verify.toml",
+                         "cpu_soft_from_policy_verify_more.toml")
     assert all(load_config(p).init_policy == "" for p in root.glob("*.toml")
                if p.name not in ("robot.example.toml", *from_policy_names))  # from nothing everywhere else
     assert all(load_config(p).dagger == DaggerConfig() for p in root.glob("*.toml")
