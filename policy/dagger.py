@@ -136,12 +136,20 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
     ``plans`` may instead be ``[N, T, 2, K, A]`` with ``zero_seeds``: both plans, the student-seeded one first,
     so that :func:`verify_labels` can let the simulator choose between them rather than the model's cost.
     """
+    if plans is not None and plans.ndim == 5 and not (zero_seeds and seed_fn is not None and plans.shape[2] == 2):
+        raise ValueError("plans of shape [N, T, 2, K, A] need zero_seeds and a seeder (both plans)")
     n, steps, a = actions.shape
     labels = np.full((n, steps, a), np.nan)
     ts = np.arange(1, steps, every)
     pick = [(b, t) for b in range(n) for t in ts if upright[b, t - 1]]
     if not pick:
         return labels, 0
+    k = plans.shape[-2] if plans is not None else horizon
+
+    def first(c: torch.Tensor) -> np.ndarray:
+        """A plan's first K actions, ``[B, K, A]``."""
+        return c[:k].clamp(-1, 1).transpose(0, 1).double().numpy()
+
     zero_wins = 0
     goals = torch.as_tensor(velocity_to_displacement(np.asarray(goal_velocities, float), limits), dtype=torch.float32)
     for lo in range(0, len(pick), chunk):
@@ -163,13 +171,7 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
             zero_wins += int(better.sum())
         labels[bs, tt] = controls[0].clamp(-1, 1).double().numpy()
         if plans is not None:
-            k = plans.shape[-2]
-
-            def first(c: torch.Tensor, k: int = k) -> np.ndarray:
-                return c[:k].clamp(-1, 1).transpose(0, 1).double().numpy()
             if plans.ndim == 5:
-                if not (zero_seeds and seed_fn is not None and plans.shape[2] == 2):
-                    raise ValueError("plans of shape [N, T, 2, K, A] need zero_seeds and a seeder (both plans)")
                 plans[bs, tt, 0], plans[bs, tt, 1] = first(seeded), first(controls0)
             else:
                 plans[bs, tt] = first(controls)

@@ -114,8 +114,10 @@ def test_zero_seeds_plan_every_state_twice_and_keep_the_cheaper_plan(car_runs) -
     np.testing.assert_allclose(both[labelled][:, 0], 0.7, rtol=1e-6)
     np.testing.assert_allclose(both[labelled][:, 1], 0.0)
     assert np.isnan(both[~labelled]).all()
+    seeds_seen.clear()
     with pytest.raises(ValueError, match="zero_seeds"):
         label_states(states, actions, upright, goals, plan, seed_fn, iterations=3, every=2, horizon=5, plans=both)
+    assert seeds_seen == []  # refused before any planning
 
 
 def _data(car_runs, every: int = 2) -> DaggerData:  # type: ignore[no-untyped-def]
