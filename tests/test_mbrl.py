@@ -803,10 +803,14 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
         from_policy, iterations=1, dagger=replace(from_policy.dagger, verify=True))
     verify = load_config(root / "cpu_soft_from_policy_verify.toml")
     assert load_config(root / "cpu_soft_from_policy_verify_more.toml") == replace(
-        verify, iterations=4, dagger=replace(verify.dagger, zero_seeds=True),
+        verify, iterations=5, dagger=replace(verify.dagger, zero_seeds=True),
         bc=replace(verify.bc, mpc_runs=False, steps=1000))
+    more = load_config(root / "cpu_soft_from_policy_verify_more.toml")
+    assert load_config(root / "cpu_soft_from_policy_verify_6.toml") == replace(
+        more, iterations=6, model=replace(more.model, refit_steps=2000),
+        trajopt=replace(more.trajopt, iters_first=15))
     from_policy_names = ("cpu_soft_from_policy.toml", "cpu_soft_from_policy_verify.toml",
-                         "cpu_soft_from_policy_verify_more.toml")
+                         "cpu_soft_from_policy_verify_more.toml", "cpu_soft_from_policy_verify_6.toml")
     assert all(load_config(p).init_policy == "" for p in root.glob("*.toml")
                if p.name not in ("robot.example.toml", *from_policy_names))  # from nothing everywhere else
     assert all(load_config(p).dagger == DaggerConfig() for p in root.glob("*.toml")
