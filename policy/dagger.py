@@ -2,6 +2,8 @@
 
     python -m policy.dagger --run runs/soft --model-iteration 8 --policy runs/soft/policy \\
         --runs 24 --every 2 --out runs/soft/dagger_ship [--workers 2] [--zero-seeds] [--verify]
+    python -m policy.dagger --run runs/soft --policy robotd/assets/policy --search 8 --search-std 0.15 \\
+        --out runs/soft/search_1
 
 The MPC runs the policy is cloned on follow the teacher's own trajectories;
 a student that errs a little drifts to states those runs never visit, and
@@ -32,6 +34,11 @@ A teacher on a learned model can then only pull the
 student toward actions that did better in the simulator. With ``--zero-seeds`` as well, both plans run
 there, and the better of the two (if it beats the student) gives the label, not the one of lower model cost.
 
+With ``--search C`` (not the paper's) there is no model and no DDP: the candidates are C perturbations of the
+student's own next 10 actions, one offset per joint held over the window (:func:`search_plans`), and the
+check above picks the label. It is a local search in the simulator around the student, for a student whose
+teacher on a learned model no longer plans better than it acts.
+
 Writes ``OUT/NAME.npz`` per design (format ``robotd-dagger`` 1: not MPC
 data, so the model refit never reads it) and ``OUT/summary.json``;
 ``python -m policy.bc_rerun ... --dagger OUT`` clones on them beside the MPC runs.
@@ -58,8 +65,8 @@ from policy.goals import DEFAULT_LIMITS, GoalLimits, sample_goal_velocities, vel
 from policy.mbrl_config import BCConfig
 from policy.rundir import atomic_path
 
-__all__ = ["DaggerData", "DAGGER_FORMAT", "student_runs", "label_states", "verify_labels", "dagger_pairs", "save_dagger",
-           "load_dagger", "load_dagger_dir", "with_dagger_pairs", "labels_only_pairs",
+__all__ = ["DaggerData", "DAGGER_FORMAT", "student_runs", "label_states", "search_plans", "verify_labels",
+           "dagger_pairs", "save_dagger", "load_dagger", "load_dagger_dir", "with_dagger_pairs", "labels_only_pairs",
            "DaggerTask", "make_tasks", "label_designs", "summarise"]
 
 DAGGER_FORMAT = ("robotd-dagger", 1)
@@ -94,21 +101,24 @@ class DaggerData:
 
 
 def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, steps: int,
-                 sim: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 sim: Any = None, starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(states [N, T+1, S], actions [N, T, A], upright [N, T])`` of the student's runs from rest.
 
     Each action is computed from the state before the step it is applied in, as in evaluation.
+    ``starts`` (``[N]`` ints): run b starts from the settled rest pose where ``starts[b]`` < 0 and from the
+    perturbed one of that seed elsewhere (:func:`reset_start`); default: every run from the settled pose.
     """
     from sim_backend.env import ModularEnv
 
     goals = np.asarray(goal_velocities, float)
     n, a = len(goals), design.num_joints
+    starts = _starts(starts, n)
     with ModularEnv(design, config=sim) as env:
         states = np.zeros((n, steps + 1, env.state_dim))
         actions = np.zeros((n, steps, a))
         upright = np.zeros((n, steps), bool)
         for b, goal in enumerate(goals):
-            current = observed = env.reset(seed=0)
+            current = observed = reset_start(env, int(starts[b]))
             states[b, 0] = env.flat_state()
             alive = True
             for t in range(steps):
@@ -120,6 +130,24 @@ def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, s
                 alive = alive and not result.terminated
                 upright[b, t] = alive
     return states, actions, upright
+
+
+def reset_start(env: Any, start: int) -> list[np.ndarray]:
+    """Reset ``env`` (a :class:`sim_backend.env.ModularEnv`) to the settled rest pose (``start`` < 0) or to
+    the perturbed rest pose of seed ``start`` (the start noise of ``robotd eval --start-noise``)."""
+    env.start_noise = start >= 0
+    states: list[np.ndarray] = env.reset(seed=max(start, 0))
+    return states
+
+
+def _starts(starts: np.ndarray | None, n: int) -> np.ndarray:
+    """``starts`` checked against the number of runs, or ``n`` settled starts (-1)."""
+    if starts is None:
+        return np.full(n, -1)
+    starts = np.asarray(starts, np.int64)
+    if starts.shape != (n,):
+        raise ValueError(f"starts must hold one seed per run ({n}), got shape {starts.shape}")
+    return starts
 
 
 def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, goal_velocities: np.ndarray,
@@ -178,9 +206,38 @@ def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, g
     return labels, zero_wins
 
 
+def search_plans(actions: np.ndarray, upright: np.ndarray, every: int, window: int, candidates: int, std: float,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A teacher with no model: ``(labels, plans)`` for :func:`verify_labels`, ``candidates`` perturbations of
+    the student's own next ``window`` actions at every ``every``-th upright state from step 1 on.
+
+    Each candidate adds one offset, drawn per joint from N(0, ``std`` squared) and held over the window, to
+    the actions the student applied from step t (clipped to [-1, 1]; fewer steps near the run's end, NaN
+    after it). Held offsets, not fresh noise per step: the window's score then speaks for the first action,
+    which is the label. ``labels`` holds the student's action at each picked state (NaN elsewhere), so the
+    check keeps it where no candidate does better. ``plans``: ``[N, T, candidates, window, A]``.
+    """
+    if candidates < 1 or window < 1 or every < 1 or std <= 0:
+        raise ValueError(f"search needs candidates, window and every of at least 1 and std > 0, got "
+                         f"{candidates!r}, {window!r}, {every!r}, {std!r}")
+    n, steps, a = actions.shape
+    labels = np.full((n, steps, a), np.nan)
+    plans = np.full((n, steps, candidates, window, a), np.nan)
+    for t in range(1, steps, every):
+        rows = np.flatnonzero(upright[:, t - 1])
+        if not rows.size:
+            continue
+        k = min(window, steps - t)
+        offsets = rng.normal(0.0, std, (rows.size, candidates, 1, a))
+        plans[rows, t, :, :k] = np.clip(actions[rows, None, t:t + k] + offsets, -1, 1)
+        labels[rows, t] = actions[rows, t]
+    return labels, plans
+
+
 def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans: np.ndarray,
                   goal_velocities: np.ndarray, sim: Any = None, dt: float = DEFAULT_LIMITS.dt,
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  starts: np.ndarray | None = None, states: np.ndarray | None = None,
+                  controller: Any = None, tail: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Check each label in the simulator: ``(labels, winner)``, each label kept where the teacher's
     plan does better than the student there and replaced by the student's own action elsewhere.
 
@@ -192,11 +249,18 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
     a flip scores -inf) gives the label. ``plans`` may hold C candidate plans per state (``[N, T, C, K, A]``,
     e.g. the student-seeded and the zero-seeded one of :func:`label_states`): each runs, and the label is
     the first action of the best one where it beats the student. The student's run is replayed exactly from
-    the same rest pose (PyBullet is deterministic) in one world; a second world is set to its state at t
+    the same start (``starts``, as given to :func:`student_runs`; PyBullet is deterministic) in one world
+    (checked against the run's ``states`` where given: a replay that leaves them is an error); a second world is set to its state at t
     (body pose and twist, joints) and every branch starts from a snapshot of that. ``winner``: ``[N, T]``
     ints, c (1-based) where candidate c gave the label, 0 where the student's action did or nothing was
     labelled (with one candidate, 1 exactly where the teacher's plan won).
+
+    With ``controller`` (the student, as for :func:`student_runs`) and ``tail`` > 0, every branch goes on for
+    ``tail`` steps more with the student in the loop, and the score is that of the whole branch: an action
+    that wins its window by leaving the robot where the student cannot go on does not win.
     """
+    if tail and controller is None:
+        raise ValueError("a tail needs the controller that drives it")
     from policy.evaluate import window_displacements, window_scores
     from sim_backend.env import ModularEnv
 
@@ -206,13 +270,22 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
     winner = np.zeros((n, steps), np.int64)
     k_max = candidates.shape[3]
     goals = np.asarray(goal_velocities, float)
+    starts = _starts(starts, n)
 
     def score(env: ModularEnv, start: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
+        seen = [env.module_states()]
         for u in us:
-            if env.step(u).terminated:
+            result = env.step(u)
+            if result.terminated:
                 return -np.inf
+            seen = [seen[-1], result.states]
+        for _ in range(tail):  # the student goes on, each action from the state one step before
+            result = env.step(np.asarray(controller(seen[0], goal), float))
+            if result.terminated:
+                return -np.inf
+            seen = [seen[-1], result.states]
         moved = window_displacements(np.stack([start, env.base_state()]), window=1)
-        return float(window_scores(moved, goal * len(us) * dt)[0])
+        return float(window_scores(moved, goal * (len(us) + tail) * dt)[0])
 
     with ModularEnv(design, config=sim) as run, ModularEnv(design, config=sim) as branch:
         branch.reset(seed=0)
@@ -220,7 +293,7 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
             todo = np.isfinite(labels[b]).all(-1)
             if not todo.any():
                 continue
-            run.reset(seed=0)
+            reset_start(run, int(starts[b]))
             for t in range(steps):
                 if todo[t]:
                     k = min(k_max, steps - t)
@@ -237,6 +310,9 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
                     branch.forget(snap)
                     labels[b, t] = actions[b, t] if winner[b, t] == 0 else candidates[b, t, winner[b, t] - 1, 0]
                 run.step(actions[b, t])
+                if states is not None and not np.allclose(run.flat_state(), states[b, t + 1], atol=1e-6):
+                    raise ValueError(f"run {b}: replaying the student's actions left its recorded states at step "
+                                     f"{t + 1} (another start, world or design?)")
     return labels, winner
 
 
@@ -355,20 +431,40 @@ class DaggerTask:
     threads: int | None
     zero_seeds: bool = False
     verify: bool = False
+    search: int = 0
+    """With ``search`` > 0 no model is used: the labels come from that many perturbations of the student's
+    own actions, checked in PyBullet (:func:`search_plans`)."""
+    search_std: float = 0.1
+    search_tail: int = 0
+    """The check's branches go on this many steps with the student in the loop (:func:`verify_labels`)."""
+    seed: int = 0
+    """Seed of the search's offsets and of the perturbed starts."""
+    start_noise_share: float = 0.0
+    """This share of the student's runs starts from a perturbed rest pose (:func:`reset_start`), the rest from
+    the settled one."""
+
+    def starts(self) -> np.ndarray:
+        """Each run's start for :func:`student_runs`: -1 (settled) or a seed of 1000 or more (perturbed)."""
+        rng = np.random.default_rng([self.seed, 1])
+        noisy = rng.random(len(self.goals)) < self.start_noise_share
+        return np.where(noisy, rng.integers(1000, 2**31, len(self.goals)), -1)
 
 
 def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, model: Path, policy: Path, out: Path,
                every: int, workers: int, steps: int | None = None, iterations: int | None = None,
-               zero_seeds: bool = False, verify: bool = False) -> list[DaggerTask]:
+               zero_seeds: bool = False, verify: bool = False, search: int = 0,
+               search_std: float = 0.1, start_noise_share: float = 0.0, search_tail: int = 0) -> list[DaggerTask]:
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
     ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
-    (:func:`verify_labels`, over the metric's 10-step window)."""
+    (:func:`verify_labels`, over the metric's 10-step window), ``search``/``search_std`` (:func:`search_plans`:
+    no model; the offsets' seeds are drawn from ``rng`` too) and ``start_noise_share``
+    (:attr:`DaggerTask.start_noise_share`), ``search_tail`` (:attr:`DaggerTask.search_tail`)."""
     t = cfg.trajopt
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
                        t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds,
-                       verify)
+                       verify, search, search_std, search_tail, int(rng.integers(2**31)), start_noise_share)
             for n in names]
 
 
@@ -413,27 +509,37 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     configure_torch(task.threads)
     design = Design.from_name(task.design)
     tic = time.perf_counter()
-    states, actions, upright = student_runs(design, CheckpointPolicy(task.policy)(design), task.goals, task.steps,
-                                            task.sim)
+    starts = task.starts()
+    student = CheckpointPolicy(task.policy)(design)
+    states, actions, upright = student_runs(design, student, task.goals, task.steps, task.sim, starts)
     drive = time.perf_counter() - tic
-    model, _ = load_checkpoint(task.model, kind="model")
-    model.requires_grad_(False)
-    policy, _ = load_checkpoint(task.policy, kind="policy")
     tic = time.perf_counter()
-    both = (2,) if task.zero_seeds else ()  # with zero seeds the simulator chooses between the two plans
-    plans = (np.full((*actions.shape[:2], *both, min(WINDOW, task.horizon), design.num_joints), np.nan)
-             if task.verify else None)
-    labels, zero_wins = label_states(states, actions, upright, task.goals,
-                                     ddp_planner(model, design, task.horizon, DEFAULT_LIMITS.dt, task.gait_amplitude),
-                                     policy_seeder(policy, model, design, task.horizon), task.iterations, task.every,
-                                     task.horizon, zero_seeds=task.zero_seeds, plans=plans)
+    plans: np.ndarray | None
+    if task.search:
+        labels, plans = search_plans(actions, upright, task.every, WINDOW, task.search, task.search_std,
+                                     np.random.default_rng(task.seed))
+        zero_wins = 0
+    else:
+        model, _ = load_checkpoint(task.model, kind="model")
+        model.requires_grad_(False)
+        policy, _ = load_checkpoint(task.policy, kind="policy")
+        both = (2,) if task.zero_seeds else ()  # with zero seeds the simulator chooses between the two plans
+        plans = (np.full((*actions.shape[:2], *both, min(WINDOW, task.horizon), design.num_joints), np.nan)
+                 if task.verify else None)
+        labels, zero_wins = label_states(states, actions, upright, task.goals,
+                                         ddp_planner(model, design, task.horizon, DEFAULT_LIMITS.dt,
+                                                     task.gait_amplitude),
+                                         policy_seeder(policy, model, design, task.horizon), task.iterations,
+                                         task.every, task.horizon, zero_seeds=task.zero_seeds, plans=plans)
     label_seconds = time.perf_counter() - tic
     tic = time.perf_counter()
     teacher_labels = int(np.isfinite(labels).all(-1).sum())
     if plans is not None:
-        labels, winner = verify_labels(design, actions, labels, plans, task.goals, task.sim)
+        labels, winner = verify_labels(design, actions, labels, plans, task.goals, task.sim, starts=starts,
+                                       states=states, controller=student, tail=task.search_tail)
         teacher_labels = int((winner > 0).sum())
-        zero_wins = int((winner == 2).sum())  # with zero seeds, the labels the zero-seeded plan gave
+        if task.zero_seeds and not task.search:
+            zero_wins = int((winner == 2).sum())  # the labels the zero-seeded plan gave
     data = DaggerData(design, states, actions, labels, upright, task.goals)
     save_dagger(data, task.out)
     gap = data.disagreement()
@@ -441,7 +547,7 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     return {
         "design": task.design, "labels": int(data.labelled.sum()), "zero_seed_labels": zero_wins,
         "teacher_labels": teacher_labels, "seconds_drive": drive, "seconds_label": label_seconds,
-        "seconds_verify": time.perf_counter() - tic if task.verify else 0.0,
+        "seconds_verify": time.perf_counter() - tic if plans is not None else 0.0,
         "student_metric": (float(np.mean([velocity_matching(states[b, :, :12], task.goals[b], DEFAULT_LIMITS.dt)
                                           for b in range(len(task.goals))]))
                            if task.steps >= WINDOW else None),  # the metric needs one 10-step window
@@ -456,7 +562,8 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, required=True, help="a run directory of robotd train (its config and model)")
-    ap.add_argument("--model-iteration", type=int, required=True, help="whose model the teacher plans on")
+    ap.add_argument("--model-iteration", type=int, default=None,
+                    help="whose model the teacher plans on (required unless --search)")
     ap.add_argument("--policy", type=Path, required=True, help="the student: a policy checkpoint")
     ap.add_argument("--runs", type=int, default=24, help="student runs per design (goals from the training "
                                                         "distribution; default 24)")
@@ -467,6 +574,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="also plan every label from zero seeds and keep the plan of lower cost on the model")
     ap.add_argument("--verify", action="store_true",
                     help="check each label in PyBullet against the student's own actions and keep the better one")
+    ap.add_argument("--search", type=int, default=0, metavar="C",
+                    help="no model: label with the best of C perturbations of the student's own actions, each run "
+                         "in PyBullet (search_plans; not the paper's)")
+    ap.add_argument("--search-std", type=float, default=0.1,
+                    help="with --search: std of the offsets added to the student's actions (default 0.1)")
+    ap.add_argument("--search-tail", type=int, default=0, metavar="N",
+                    help="the check's branches go on N steps more with the student in the loop, scored as a "
+                         "whole (default 0: the 10-step window alone)")
+    ap.add_argument("--start-noise-share", type=float, default=0.0,
+                    help="this share of the student's runs starts from a perturbed rest pose (as robotd eval "
+                         "--start-noise; other seeds), the rest from the settled one (default 0)")
     ap.add_argument("--designs", default=None, help="comma list (default: the run's training designs)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the goals")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the run's trajopt workers)")
@@ -474,14 +592,26 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.runs < 1 or args.every < 1 or (args.steps is not None and args.steps < 2):
         ap.error("--runs and --every must be at least 1 and --steps at least 2")
+    if not 0.0 <= args.start_noise_share <= 1.0:
+        ap.error(f"--start-noise-share must lie in [0, 1], got {args.start_noise_share}")
+    if args.search_tail < 0:
+        ap.error(f"--search-tail must be 0 or more, got {args.search_tail}")
+    if args.search < 0 or (args.search and args.search_std <= 0):
+        ap.error(f"--search must be 0 or more and --search-std above 0, got {args.search} and {args.search_std}")
+    if args.search and (args.zero_seeds or args.model_iteration is not None):
+        ap.error("--search plans with no model: leave out --model-iteration and --zero-seeds")
+    if not args.search and args.model_iteration is None:
+        ap.error("give --model-iteration (the teacher's model) or --search C")
     cfg = load_config(args.run / "config.toml")
     model = args.run / f"iter{args.model_iteration}" / "model"
-    if not (model / "manifest.json").exists():
+    if not args.search and not (model / "manifest.json").exists():
         ap.error(f"{model}: no model checkpoint (has iteration {args.model_iteration} run its model stage?)")
     names = args.designs.split(",") if args.designs else list(cfg.designs)
     workers = default_workers(args.workers if args.workers is not None else cfg.trajopt.workers)
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
-                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, args.verify)
+                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds,
+                       args.verify or bool(args.search), args.search, args.search_std, args.start_noise_share,
+                       args.search_tail)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
@@ -493,7 +623,9 @@ def main(argv: list[str] | None = None) -> int:
               f"label {o['seconds_label']:.0f} s, verify {o['seconds_verify']:.0f} s", file=sys.stderr)
     summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
                "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
-               "zero_seeds": args.zero_seeds, "verify": args.verify, "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
+               "zero_seeds": args.zero_seeds, "verify": args.verify or bool(args.search), "search": args.search,
+               "search_std": args.search_std, "start_noise_share": args.start_noise_share,
+               "search_tail": args.search_tail, "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps({k: v for k, v in summary.items() if k.startswith("dagger_") or k == "seconds"}))

@@ -254,3 +254,96 @@ def test_labels_alone_make_the_cloning_pairs_of_every_design(car_runs, tmp_path:
         labels_only_pairs([CAR, Design.from_name("lnllnl")], [tmp_path / "d1"], BCConfig())
     with pytest.raises(ValueError, match="no DAgger labels of wnwwnw in no directory"):
         labels_only_pairs([CAR], [], BCConfig())
+
+
+def test_search_plans_hold_one_offset_per_candidate_over_the_window() -> None:
+    from policy.dagger import search_plans
+
+    n, steps, a, c, k = 3, 12, 4, 5, 4
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.5, 0.5, (n, steps, a))
+    actions[0, :, 0] = 0.95  # near the limit: the offsets are clipped there
+    upright = np.ones((n, steps), bool)
+    upright[2, 4:] = False  # run 2 flipped at step 4: nothing labelled after it
+    labels, plans = search_plans(actions, upright, 2, k, c, 0.2, np.random.default_rng(1))
+    assert plans.shape == (n, steps, c, k, a)
+    picked = np.isfinite(labels).all(-1)
+    expect = np.zeros((n, steps), bool)
+    expect[:, 1::2] = True
+    expect[2, 5:] = False  # state t needs step t - 1 to have ended upright
+    np.testing.assert_array_equal(picked, expect)
+    np.testing.assert_array_equal(labels[picked], actions[picked])  # the student's own action until checked
+    assert np.isnan(plans[~picked]).all()
+    for b, t in zip(*np.nonzero(picked), strict=True):
+        m = min(k, steps - t)
+        assert np.isnan(plans[b, t, :, m:]).all() and np.isfinite(plans[b, t, :, :m]).all()  # ends with the run
+        offset = plans[b, t, :, :m] - actions[b, None, t:t + m]
+        free = np.abs(plans[b, t, :, :m]) < 1  # where not clipped the offset is the same at every step
+        held = np.where(free, offset, np.nan)
+        np.testing.assert_allclose(np.nanmax(held, 1), np.nanmin(held, 1), atol=1e-12)
+    assert np.abs(plans[np.isfinite(plans)]).max() <= 1.0
+    offsets = (plans[:, :, :, 0] - actions[:, :, None])[picked][..., 1:]  # joint 0 of run 0 is clipped
+    assert 0.15 < offsets.std() < 0.25
+    with pytest.raises(ValueError, match="std > 0"):
+        search_plans(actions, upright, 2, k, c, 0.0, rng)
+
+
+def test_search_labels_a_standing_student_with_actions_that_turn_it_the_goals_way() -> None:
+    """The student stands still while the goal is to turn; the best of eight perturbations of standing still,
+    each run in PyBullet, gives the label where it turns the car closer to the goal than standing does."""
+    from policy.dagger import search_plans, verify_labels
+
+    goals = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    states, actions, upright = student_runs(CAR, lambda s, g: np.zeros(CAR.num_joints), goals, 10)
+    labels, plans = search_plans(actions, upright, 3, 10, 8, 0.5, np.random.default_rng(0))
+    out, winner = verify_labels(CAR, actions, labels, plans, goals)
+    picked = np.isfinite(labels).all(-1)
+    assert picked.sum() == 6 and (winner[picked] > 0).mean() > 0.5  # standing still is rarely the best of eight
+    with_plus = student_runs(CAR, lambda s, g: np.ones(CAR.num_joints), goals[:1], 6)[0][0]
+    turn = float(np.sign(with_plus[-1, 5] - with_plus[0, 5]))  # the way every joint at +1 turns it
+    assert turn != 0
+    for b in range(2):
+        won = winner[b] > 0
+        np.testing.assert_array_equal(out[b, won], plans[b, won, winner[b, won] - 1, 0])
+        np.testing.assert_array_equal(out[b, ~won & picked[b]], 0.0)
+        # the winning offsets lean toward the joints' turn of the goal's way
+        assert np.sign(out[b, won].mean()) == turn * np.sign(goals[b, 2])
+
+
+def test_runs_from_perturbed_starts_are_replayed_from_the_same_start_when_checked() -> None:
+    from policy.dagger import search_plans, verify_labels
+
+    goals = np.array([[0.2, 0.0, 0.0]] * 3)
+    starts = np.array([-1, 1234, 1234])
+    states, actions, upright = student_runs(CAR, _drive, goals, 6, starts=starts)
+    np.testing.assert_array_equal(states[1], states[2])  # a seed gives one start
+    assert np.abs(states[1, 0, 12:] - states[0, 0, 12:]).max() > 1e-3  # the joints start elsewhere
+    labels, plans = search_plans(actions, upright, 2, 4, 2, 0.3, np.random.default_rng(0))
+    out, _ = verify_labels(CAR, actions, labels, plans, goals, starts=starts, states=states)
+    assert np.isfinite(out[:, 1::2]).all()
+    with pytest.raises(ValueError, match="run 1: replaying the student's actions left its recorded states"):
+        verify_labels(CAR, actions, labels, plans, goals, states=states)  # replayed from the settled pose
+    with pytest.raises(ValueError, match="one seed per run"):
+        student_runs(CAR, _drive, goals, 2, starts=np.array([1, 2]))
+
+
+def test_a_tail_runs_the_student_on_in_every_branch_one_step_late() -> None:
+    from policy.dagger import search_plans, verify_labels
+
+    goals = np.array([[0.2, 0.0, 0.0]])
+    states, actions, upright = student_runs(CAR, _drive, goals, 6)
+    labels, plans = search_plans(actions, upright, 2, 3, 2, 0.3, np.random.default_rng(0))
+    seen: list[np.ndarray] = []
+
+    def student(module_states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+        seen.append(np.concatenate(module_states))
+        return _drive(module_states, goal)
+
+    out, _ = verify_labels(CAR, actions, labels, plans, goals, controller=student, tail=4)
+    picked = int(np.isfinite(labels).all(-1).sum())
+    assert picked == 3 and len(seen) == picked * 3 * 4  # every branch (the student's own and two candidates)
+    # the student's own branch from step 1 replays its run: its tail's first action sees the state at step 3,
+    # one step before the state it acts in (step 1 + 3 window steps = 4)
+    np.testing.assert_allclose(seen[0], states[0, 3], atol=1e-9)
+    with pytest.raises(ValueError, match="a tail needs the controller"):
+        verify_labels(CAR, actions, labels, plans, goals, tail=2)

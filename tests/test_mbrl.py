@@ -246,6 +246,21 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     with pytest.raises(SystemExit):
         dagger(["--run", str(run), "--model-iteration", "7", "--policy", str(run / "policy"), "--out",
                 str(tmp_path / "bad")])
+    # the search teacher: no model, the best of C perturbations of the student's own actions in PyBullet
+    assert dagger(["--run", str(run), "--policy", str(run / "policy"), "--runs", "2", "--steps", "10", "--every",
+                   "3", "--workers", "1", "--search", "4", "--search-std", "0.3", "--search-tail", "3",
+                   "--start-noise-share", "1", "--out", str(tmp_path / "search")]) == 0
+    found = load_dagger(tmp_path / "search" / "lnllnl.npz")
+    searched = json.loads((tmp_path / "search" / "summary.json").read_text())
+    assert searched["search"] == 4 and searched["verify"] and found.labelled.sum() >= 2
+    assert searched["search_tail"] == 3 and searched["start_noise_share"] == 1
+    assert not np.allclose(found.states[0, 0], found.states[1, 0])  # every run from its own perturbed start
+    moved = ~np.isclose(found.labels, found.actions, atol=1e-6).all(-1) & found.labelled
+    assert int(moved.sum()) == sum(d["teacher_labels"] for d in searched["designs"] if d["design"] == "lnllnl")
+    for bad in (["--search", "4", "--model-iteration", "2"], ["--search", "4", "--search-std", "0"], [],
+                ["--search", "4", "--start-noise-share", "2"], ["--search", "4", "--search-tail", "-1"]):
+        with pytest.raises(SystemExit):
+            dagger(["--run", str(run), "--policy", str(run / "policy"), "--out", str(tmp_path / "bad"), *bad])
     assert (run / "policy" / "weights.pt").read_bytes() == before  # the run is left alone
     rerun = PolicyRunner.from_checkpoint(tmp_path / "rerun", Design.from_name("lnllnl"))
     assert all(np.isfinite(o).all() for o in rerun.act([np.zeros(8)] + [np.zeros(6)] * 4))
