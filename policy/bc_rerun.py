@@ -55,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="whose MPC trajectories to clone (a comma list merges iterations)")
     ap.add_argument("--steps", type=int, required=True)
     ap.add_argument("--max-seconds", type=float, default=0.0, help="wall-time cap (0: none)")
+    ap.add_argument("--lr", type=float, default=None, help="learning rate (default: the run's [bc] setting)")
     ap.add_argument("--lr-final-factor", type=float, default=None,
                     help="anneal the learning rate to lr x this (default: the run's [bc] setting)")
     ap.add_argument("--nll-beta", type=float, default=None,
@@ -79,10 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.dagger_repeat < 1:
         ap.error(f"--dagger-repeat must be at least 1, got {args.dagger_repeat}")
+    if args.lr is not None and not args.lr > 0:
+        ap.error(f"--lr must be above 0, got {args.lr}")
     if args.nll_beta is not None and not 0.0 <= args.nll_beta <= 1.0:
         ap.error(f"--nll-beta must lie in [0, 1], got {args.nll_beta}")
     cfg = load_config(args.run / "config.toml")
     bc = replace(cfg.bc, steps=args.steps, max_seconds=args.max_seconds)
+    if args.lr is not None:
+        bc = replace(bc, lr=args.lr)
     if args.lr_final_factor is not None:
         bc = replace(bc, lr_final_factor=args.lr_final_factor)
     if args.nll_beta is not None:
@@ -117,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             + (", with mirror pairs" if cfg.bc.mirror else "")
             + (f", warm-started from {args.init}" if args.init else "")
             + (f", seed {seed}" if args.seed is not None else "")
+            + (f", lr {bc.lr:g}" if args.lr is not None else "")
             + (f", with the DAgger labels of {', '.join(map(str, args.dagger))} x{args.dagger_repeat}"
                if args.dagger else "")
             + (", the DAgger labels alone (no MPC runs)" if args.dagger_only else ""))
