@@ -249,9 +249,9 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
     a flip scores -inf) gives the label. ``plans`` may hold C candidate plans per state (``[N, T, C, K, A]``,
     e.g. the student-seeded and the zero-seeded one of :func:`label_states`): each runs, and the label is
     the first action of the best one where it beats the student. The student's run is replayed exactly from
-    the same start (``starts``, as given to :func:`student_runs`; PyBullet is deterministic) in one world
-    (checked against the run's ``states`` where given: a replay that leaves them is an error); a second world is set to its state at t
-    (body pose and twist, joints) and every branch starts from a snapshot of that. ``winner``: ``[N, T]``
+    the same start (``starts``, as given to :func:`student_runs`; PyBullet is deterministic) in one world,
+    checked against the run's ``states`` where given (a replay that leaves them is an error); a second world
+    is set to its state at t (body pose and twist, joints) and every branch starts from a snapshot of that. ``winner``: ``[N, T]``
     ints, c (1-based) where candidate c gave the label, 0 where the student's action did or nothing was
     labelled (with one candidate, 1 exactly where the teacher's plan won).
 
