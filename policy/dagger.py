@@ -251,9 +251,9 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
     the first action of the best one where it beats the student. The student's run is replayed exactly from
     the same start (``starts``, as given to :func:`student_runs`; PyBullet is deterministic) in one world,
     checked against the run's ``states`` where given (a replay that leaves them is an error); a second world
-    is set to its state at t (body pose and twist, joints) and every branch starts from a snapshot of that. ``winner``: ``[N, T]``
-    ints, c (1-based) where candidate c gave the label, 0 where the student's action did or nothing was
-    labelled (with one candidate, 1 exactly where the teacher's plan won).
+    is set to its state at t (body pose and twist, joints) and every branch starts from a snapshot of that.
+    ``winner``: ``[N, T]`` ints, c (1-based) where candidate c gave the label, 0 where the student's action
+    did or nothing was labelled (with one candidate, 1 exactly where the teacher's plan won).
 
     With ``controller`` (the student, as for :func:`student_runs`) and ``tail`` > 0, every branch goes on for
     ``tail`` steps more with the student in the loop, and the score is that of the whole branch: an action
@@ -273,17 +273,13 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
     starts = _starts(starts, n)
 
     def score(env: ModularEnv, start: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
-        seen = [env.module_states()]
-        for u in us:
+        seen = [env.module_states()] * 2  # the states before and after the last step
+        for i in range(len(us) + tail):  # the given actions, then the student, one step late
+            u = us[i] if i < len(us) else np.asarray(controller(seen[0], goal), float)
             result = env.step(u)
             if result.terminated:
                 return -np.inf
-            seen = [seen[-1], result.states]
-        for _ in range(tail):  # the student goes on, each action from the state one step before
-            result = env.step(np.asarray(controller(seen[0], goal), float))
-            if result.terminated:
-                return -np.inf
-            seen = [seen[-1], result.states]
+            seen = [seen[1], result.states]
         moved = window_displacements(np.stack([start, env.base_state()]), window=1)
         return float(window_scores(moved, goal * (len(us) + tail) * dt)[0])
 
@@ -464,7 +460,8 @@ def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, 
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
                        t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds,
-                       verify, search, search_std, search_tail, int(rng.integers(2**31)), start_noise_share)
+                       verify, search=search, search_std=search_std, search_tail=search_tail,
+                       seed=int(rng.integers(2**31)), start_noise_share=start_noise_share)
             for n in names]
 
 
@@ -608,10 +605,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"{model}: no model checkpoint (has iteration {args.model_iteration} run its model stage?)")
     names = args.designs.split(",") if args.designs else list(cfg.designs)
     workers = default_workers(args.workers if args.workers is not None else cfg.trajopt.workers)
+    verify = args.verify or bool(args.search)  # the search's candidates are chosen by the check
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
-                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds,
-                       args.verify or bool(args.search), args.search, args.search_std, args.start_noise_share,
-                       args.search_tail)
+                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, verify,
+                       search=args.search, search_std=args.search_std, start_noise_share=args.start_noise_share,
+                       search_tail=args.search_tail)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
@@ -623,9 +621,10 @@ def main(argv: list[str] | None = None) -> int:
               f"label {o['seconds_label']:.0f} s, verify {o['seconds_verify']:.0f} s", file=sys.stderr)
     summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
                "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
-               "zero_seeds": args.zero_seeds, "verify": args.verify or bool(args.search), "search": args.search,
+               "zero_seeds": args.zero_seeds, "verify": verify, "search": args.search,
                "search_std": args.search_std, "start_noise_share": args.start_noise_share,
-               "search_tail": args.search_tail, "seed": args.seed, "seconds": time.perf_counter() - tic, "designs": outs,
+               "search_tail": args.search_tail, "seed": args.seed, "seconds": time.perf_counter() - tic,
+               "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps({k: v for k, v in summary.items() if k.startswith("dagger_") or k == "seconds"}))
