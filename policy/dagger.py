@@ -430,7 +430,7 @@ class DaggerTask:
     search: int = 0
     """With ``search`` > 0 no model is used: the labels come from that many perturbations of the student's
     own actions, checked in PyBullet (:func:`search_plans`)."""
-    search_std: float = 0.1
+    search_std: float = 0.15
     search_tail: int = 0
     """The check's branches go on this many steps with the student in the loop (:func:`verify_labels`)."""
     seed: int = 0
@@ -449,7 +449,7 @@ class DaggerTask:
 def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, model: Path, policy: Path, out: Path,
                every: int, workers: int, steps: int | None = None, iterations: int | None = None,
                zero_seeds: bool = False, verify: bool = False, search: int = 0,
-               search_std: float = 0.1, start_noise_share: float = 0.0, search_tail: int = 0) -> list[DaggerTask]:
+               search_std: float = 0.15, start_noise_share: float = 0.0, search_tail: int = 0) -> list[DaggerTask]:
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
     ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
@@ -574,8 +574,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--search", type=int, default=0, metavar="C",
                     help="no model: label with the best of C perturbations of the student's own actions, each run "
                          "in PyBullet (search_plans; not the paper's)")
-    ap.add_argument("--search-std", type=float, default=0.1,
-                    help="with --search: std of the offsets added to the student's actions (default 0.1)")
+    ap.add_argument("--search-std", type=float, default=0.15,
+                    help="with --search: std of the offsets added to the student's actions (default 0.15)")
     ap.add_argument("--search-tail", type=int, default=0, metavar="N",
                     help="the check's branches go on N steps more with the student in the loop, scored as a "
                          "whole (default 0: the 10-step window alone)")

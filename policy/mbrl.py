@@ -13,13 +13,17 @@ Stages, each recorded by a marker in the run directory (:mod:`policy.rundir`):
    ``dagger_i``  (``[dagger] runs_per_design`` > 0, i > 1 or an ``init_policy``;
                  not in the paper) the previous policy drives every design in PyBullet and
                  the MPC teacher on model i labels the states it reaches
-                 (:mod:`policy.dagger`);
+                 (:mod:`policy.dagger`), or with ``[dagger] search`` a search around the
+                 student's own actions in PyBullet;
    ``bc_i``      behaviour cloning of the GNN policy on iteration i's data
                  (and its DAgger labels), warm-started from the previous policy;
    ``eval_i``    the velocity-matching metric of the policy in PyBullet (with
                  ``[bc] keep_best``, not in the paper, the best policy before it,
                  ``init_policy``'s included (stage ``eval_0``), stays iteration i's
                  when it scored higher than the cloning);
+   A search-only run (``dagger.search`` with ``bc.mpc_runs`` off,
+   :attr:`~policy.mbrl_config.MBRLConfig.model_free`) has no ``collect``,
+   ``model_i`` or ``trajopt_i`` stages: nothing it clones needs a model.
 3. ``final``: the best iteration's policy (by its mean metric on the
    per-iteration designs) evaluated on ``eval.final_designs`` and exported
    with its results to ``RUN/policy``.
@@ -136,12 +140,15 @@ class Loop:
     # -- the loop ---------------------------------------------------------------
 
     def execute(self) -> dict[str, Any]:
-        self.run.run_stage("collect", self.collect)
+        with_model = not self.cfg.model_free  # a search-only run needs no data, model or MPC runs
+        if with_model:
+            self.run.run_stage("collect", self.collect)
         if self.cfg.bc.keep_best and self.cfg.init_policy:
             self.run.run_stage("eval_0", self.evaluate_init)
         for i in range(1, self.cfg.iterations + 1):
-            self.run.run_stage(f"model_{i}", lambda i=i: self.model(i))  # type: ignore[misc]
-            self.run.run_stage(f"trajopt_{i}", lambda i=i: self.trajopt(i))  # type: ignore[misc]
+            if with_model:
+                self.run.run_stage(f"model_{i}", lambda i=i: self.model(i))  # type: ignore[misc]
+                self.run.run_stage(f"trajopt_{i}", lambda i=i: self.trajopt(i))  # type: ignore[misc]
             if self.runs_dagger(i):
                 self.run.run_stage(f"dagger_{i}", lambda i=i: self.dagger(i))  # type: ignore[misc]
             self.run.run_stage(f"bc_{i}", lambda i=i: self.bc(i))  # type: ignore[misc]
@@ -250,7 +257,7 @@ class Loop:
 
     def dagger(self, i: int) -> dict[str, Any]:
         """The previous iteration's student (for iteration 1 the ``init_policy``) drives, the teacher on model
-        ``i`` labels (:mod:`policy.dagger`)."""
+        ``i`` (or with ``dagger.search`` the search in PyBullet) labels (:mod:`policy.dagger`)."""
         from policy.dagger import label_designs, make_tasks, summarise
 
         d = self.cfg.dagger
@@ -259,7 +266,9 @@ class Loop:
         workers = default_workers(self.cfg.trajopt.workers)
         tasks = make_tasks(self.cfg, self.names, np.random.default_rng([self.cfg.seed, i, 20111]),
                            d.runs_per_design, self.model_path(i), student, self.dagger_path(i),
-                           d.every, workers, zero_seeds=d.zero_seeds, verify=d.verify)
+                           d.every, workers, zero_seeds=d.zero_seeds, verify=d.verify or bool(d.search),
+                           search=d.search, search_std=d.search_std, start_noise_share=d.start_noise_share,
+                           search_tail=d.search_tail)
         self.dagger_path(i).mkdir(parents=True, exist_ok=True)
         outs = label_designs(tasks, workers, self.progress)
         return {**summarise(outs), **{f"dagger_student_metric_{o['design']}": o["student_metric"] for o in outs}}
@@ -557,7 +566,8 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "trajopt.start_states", "bc.steps", "bc.max_seconds", "bc.mirror", "bc.data_iterations",
                      "bc.keep_best", "bc.mpc_runs",
                      "dagger.runs_per_design", "dagger.every", "dagger.repeat",
-                     "dagger.zero_seeds", "dagger.verify")
+                     "dagger.zero_seeds", "dagger.verify", "dagger.search", "dagger.search_std",
+                     "dagger.search_tail", "dagger.start_noise_share")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
@@ -591,6 +601,11 @@ def changes_by_first_iteration(run: RunDir, keys: list[str], iterations: int, st
         first = next((i for i in range(1, iterations + 1) if not run.done(f"{stage}_{i}")), started + 1)
         out.setdefault(first, []).append(k)
     return dict(sorted(out.items()))
+
+
+def _model_free(config: dict[str, Any]) -> bool:
+    """:attr:`MBRLConfig.model_free` of a config's dict form (a stored one may lack the search keys)."""
+    return bool(config.get("dagger", {}).get("search", 0)) and not config.get("bc", {}).get("mpc_runs", True)
 
 
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
@@ -649,4 +664,7 @@ def check_resume(stored: dict[str, Any], current: dict[str, Any], run_dir: Path)
     if now < before:
         raise TrainConfigError(f"{run_dir} was started with {before} iterations; a resume may add iterations, "
                                f"not drop them ({now} asked)")
+    if _model_free(stored) and not _model_free(current):
+        raise TrainConfigError(f"{run_dir} has no model or MPC runs (dagger.search with bc.mpc_runs off); its "
+                               "iterations cannot go on with a model: start a new run directory")
     return before, differ

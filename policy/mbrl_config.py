@@ -327,11 +327,35 @@ class DaggerConfig:
     student's own actions each run the metric's 10-step window from the student's state, and the student's
     action replaces the label where it got closer to the goal (a teacher on a learned model may plan worse
     than the student it labels)."""
+    search: int = 0
+    """Label with no model (:func:`policy.dagger.search_plans`; not the paper's): at each picked state, this
+    many candidates each add one offset (per joint, N(0, ``search_std`` squared), held over the metric's
+    10-step window) to the student's own next actions; each runs in PyBullet and the label is the first
+    action of the best one where it beats the student (the ``verify`` check; implied). 0: the MPC teacher
+    on the iteration's model. With ``bc.mpc_runs`` off as well nothing needs a model or MPC runs, so the
+    run has no ``collect``, ``model_i`` or ``trajopt_i`` stages (:attr:`MBRLConfig.model_free`): each
+    iteration is then a round of search labels, cloning and evaluation (configs/cpu_search.toml)."""
+    search_std: float = 0.15
+    """Std of the search's offsets (the actions' range is [-1, 1])."""
+    search_tail: int = 0
+    """The check's branches go on this many steps more with the student driving and are scored as a whole
+    (0: the 10-step window alone)."""
+    start_noise_share: float = 0.0
+    """This share of the student's runs starts from a perturbed rest pose (the start noise of ``robotd eval
+    --start-noise``, seeds of 1000 and up, so never an evaluation start), the rest from the settled one."""
 
     def __post_init__(self) -> None:
         if self.runs_per_design < 0 or self.every < 1 or self.repeat < 1:
             raise TrainConfigError(f"[dagger]: runs_per_design must be 0 (off) or more and every and repeat at "
                                    f"least 1, got {self.runs_per_design!r}, {self.every!r}, {self.repeat!r}")
+        if self.search < 0 or self.search_std <= 0 or self.search_tail < 0:
+            raise TrainConfigError(f"[dagger]: search and search_tail must be 0 or more and search_std above 0, "
+                                   f"got {self.search!r}, {self.search_tail!r}, {self.search_std!r}")
+        if not 0.0 <= self.start_noise_share <= 1.0:
+            raise TrainConfigError(f"[dagger]: start_noise_share must lie in [0, 1], got {self.start_noise_share!r}")
+        if self.search and self.zero_seeds:
+            raise TrainConfigError("[dagger]: search plans with no model, so zero_seeds (a second DDP plan) does "
+                                   "not apply; leave one of them out")
 
 
 @dataclass(frozen=True)
@@ -398,9 +422,18 @@ class MBRLConfig:
         if not self.bc.mpc_runs and not (self.dagger.runs_per_design and self.init_policy):
             raise TrainConfigError("bc.mpc_runs = false clones the DAgger labels alone, so every iteration needs "
                                    "them: set dagger.runs_per_design and init_policy")
+        if self.dagger.search and not self.dagger.runs_per_design:
+            raise TrainConfigError("dagger.search labels the student's runs: set dagger.runs_per_design")
         if self.trajopt.start_states not in START_STATES:
             raise TrainConfigError(f"trajopt.start_states must be one of {', '.join(START_STATES)}, "
                                    f"got {self.trajopt.start_states!r}")
+
+    @property
+    def model_free(self) -> bool:
+        """A run with no dynamics model: the labels come from the search in the simulator
+        (``dagger.search``) and the cloning takes them alone (``bc.mpc_runs`` off), so the ``collect``,
+        ``model_i`` and ``trajopt_i`` stages have nothing to give and do not run."""
+        return bool(self.dagger.search) and not self.bc.mpc_runs
 
 
 T = TypeVar("T")

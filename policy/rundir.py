@@ -27,7 +27,8 @@ from typing import Any
 
 __all__ = ["RunDir", "atomic_write_bytes", "atomic_write_text", "atomic_path", "PLOT_KEYS"]
 
-PLOT_KEYS = ("model_val_error", "model_val_baseline", "mpc_metric", "bc_val_u_mse", "policy_metric_train")
+PLOT_KEYS = ("model_val_error", "model_val_baseline", "mpc_metric", "dagger_student_metric", "bc_val_u_mse",
+             "policy_metric_train")
 """The metrics drawn in metrics.png when present (else every numeric column)."""
 
 

@@ -613,6 +613,49 @@ def test_a_run_goes_on_from_an_init_policy(tmp_path: Path) -> None:
     assert 0 < distance(trained, init) < 0.2 * distance(trained, fresh)
 
 
+def test_a_search_run_has_no_model_clones_every_rounds_labels_and_cannot_take_a_model_later(tmp_path: Path) -> None:
+    import torch
+
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import make_manifest, save_checkpoint
+    from policy.dagger import load_dagger
+    from policy.policy_net import build_policy
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY))
+    torch.manual_seed(5)
+    save_checkpoint(tmp_path / "init", build_policy(DEFAULT_CATALOG, cfg.bc.gnn()),
+                    make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(), dt=1 / 12, trained=True))
+    search = ('init_policy = "init"\n' + TINY.replace("[bc]\n", "[bc]\nmpc_runs = false\nkeep_best = true\ndata_iterations = 0\n")
+              + "\n[dagger]\nruns_per_design = 2\nsearch = 3\nsearch_std = 0.3\nstart_noise_share = 1.0\n")
+    config, run = _write(tmp_path / "search.toml", search), tmp_path / "run"
+    assert load_config(config).model_free
+    assert run_from_config(config, run) == 0
+    done = sorted(p.stem for p in (run / "stages").glob("*.json"))
+    assert done == ["bc_1", "bc_2", "dagger_1", "dagger_2", "eval_0", "eval_1", "eval_2", "final"]
+    assert not (run / "data").exists() and not (run / "iter1" / "model").exists()  # no data, model or MPC runs
+    # each round's labels: the search's (no model), every run from a perturbed start, some candidate winning
+    for i in (1, 2):
+        labels = json.loads((run / "stages" / f"dagger_{i}.json").read_text())["summary"]
+        assert 0 < labels["dagger_teacher_labels"] <= labels["dagger_labels"]
+        assert labels["dagger_zero_seed_labels"] == 0
+        found = load_dagger(run / f"iter{i}" / "dagger" / "lnllnl.npz")
+        assert found.states.shape[:2] == (2, 21)  # trajopt.replans x execute steps
+        assert not np.allclose(found.states[0, 0], found.states[1, 0])  # two perturbed starts, not the rest pose
+    # iteration 2 clones both rounds' labels: twice about as many pairs as iteration 1
+    pairs = [json.loads((run / "stages" / f"bc_{i}.json").read_text())["summary"]["pairs"] for i in (1, 2)]
+    assert 1.5 * pairs[0] < pairs[1] < 2.5 * pairs[0]
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [r["iteration"] for r in rows] == ["1", "2"] and "dagger_student_metric" in rows[0]
+    assert "mpc_metric" not in rows[0] and (run / "policy" / "manifest.json").exists()
+    # an extension may change the search's settings, but not give the model-free run a model
+    assert run_from_config(_write(tmp_path / "more.toml", search.replace("iterations = 2", "iterations = 3")
+                                  .replace("search_std = 0.3", "search_std = 0.2")), run) == 0
+    assert (run / "stages" / "dagger_3.json").exists() and not (run / "iter3" / "model").exists()
+    with pytest.raises(TrainConfigError, match="no model or MPC runs .*start a new run directory"):
+        run_from_config(_write(tmp_path / "model.toml", search.replace("iterations = 2", "iterations = 4")
+                               .replace("mpc_runs = false", "mpc_runs = true")), run)
+
+
 def test_an_init_policy_must_be_a_gnn_policy_of_the_clonings_widths(tmp_path: Path) -> None:
     import torch
 
@@ -662,6 +705,12 @@ BAD_CONFIGS = [
     ("[bc]\nmpc_runs = false\n\n[dagger]\nruns_per_design = 4\n", r"bc\.mpc_runs = false clones the DAgger labels "
                                                                    r"alone, .* set dagger\.runs_per_design and init_policy"),
     ("[collect]\npolicy_noise = -0.1\n", r"collect\.policy_noise must be >= 0, got -0\.1"),
+    ("[dagger]\nsearch = -1\n", r"\[dagger\]: search and search_tail must be 0 or more and search_std above 0, "
+                                r"got -1, 0, 0\.15"),
+    ("[dagger]\nsearch = 4\nsearch_std = 0\n", r"search_std above 0, got 4, 0, 0\.0"),
+    ("[dagger]\nstart_noise_share = 1.5\n", r"\[dagger\]: start_noise_share must lie in \[0, 1\], got 1\.5"),
+    ("[dagger]\nsearch = 4\nzero_seeds = true\n", r"search plans with no model, so zero_seeds"),
+    ("[dagger]\nsearch = 4\n", r"dagger\.search labels the student's runs: set dagger\.runs_per_design"),
     ("init_policy = 'nowhere'\n", r"init_policy 'nowhere' is not a checkpoint directory \(no .*nowhere"),
 ]
 """A config text and the error it must raise (a regular expression)."""
@@ -826,8 +875,17 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
     assert load_config(root / "cpu_soft_from_policy_verify_6.toml") == replace(
         more, iterations=6, model=replace(more.model, refit_steps=2000),
         trajopt=replace(more.trajopt, iters_first=15))
+    # the search rounds from the shipped policy: no model, the search's labels alone, a short slow fine-tune
+    searched = load_config(root / "cpu_search.toml")
+    assert searched == replace(
+        from_policy, iterations=4,
+        dagger=replace(from_policy.dagger, search=8, search_std=0.15, start_noise_share=0.5),
+        bc=replace(from_policy.bc, mpc_runs=False, steps=500, lr=0.0005),
+        eval=replace(from_policy.eval, start_noise_seeds=4))
+    assert searched.model_free and not more.model_free
     from_policy_names = ("cpu_soft_from_policy.toml", "cpu_soft_from_policy_verify.toml",
-                         "cpu_soft_from_policy_verify_more.toml", "cpu_soft_from_policy_verify_6.toml")
+                         "cpu_soft_from_policy_verify_more.toml", "cpu_soft_from_policy_verify_6.toml",
+                         "cpu_search.toml")
     assert all(load_config(p).init_policy == "" for p in root.glob("*.toml")
                if p.name not in ("robot.example.toml", *from_policy_names))  # from nothing everywhere else
     assert all(load_config(p).dagger == DaggerConfig() for p in root.glob("*.toml")
