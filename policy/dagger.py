@@ -354,12 +354,14 @@ def _concat_pairs(parts: list[Any]) -> Any:
 
 
 def labels_only_pairs(designs: list[Design], dirs: list[Path], cfg: BCConfig) -> list[Any]:
-    """The DAgger pairs of ``dirs`` alone, one :class:`policy.bc.BCData` per design (``[bc] mpc_runs = false``);
-    a design with no labels there is an error naming it."""
+    """The DAgger pairs of ``dirs`` alone, one :class:`policy.bc.BCData` per design (``[bc] mpc_runs = false``).
+    A directory may lack some designs (e.g. more labels of one design, ``python -m policy.dagger --designs``);
+    a design with no labels in any of them is an error naming it."""
     out = []
     for design in designs:
         name = design.label()
-        parts = [dagger_pairs(load_dagger_dir(p, [name])[name], cfg) for p in dirs]
+        parts = [dagger_pairs(load_dagger(Path(p) / f"{name}.npz"), cfg) for p in dirs
+                 if (Path(p) / f"{name}.npz").exists()]
         if not parts or not sum(len(x.u) for x in parts):
             raise ValueError(f"no DAgger labels of {name} in {', '.join(map(str, dirs)) or 'no directory'}: "
                              "cloning the labels alone needs some for every design")

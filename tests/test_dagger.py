@@ -250,7 +250,10 @@ def test_labels_alone_make_the_cloning_pairs_of_every_design(car_runs, tmp_path:
     assert len(pairs.u) == 2 * len(alone.u) > 0 and float(pairs.tau_mask.sum()) == 0.0  # no torque labels
     torch.testing.assert_close(pairs.inputs, torch.cat([alone.inputs, alone.inputs]))
     torch.testing.assert_close(pairs.u, torch.cat([alone.u, alone.u]))
-    with pytest.raises(FileNotFoundError, match="no DAgger labels for lnllnl"):
+    # a directory may hold more labels of some designs alone; a design with none anywhere is refused by name
+    (again,) = labels_only_pairs([CAR], [tmp_path / "d1", tmp_path / "d2", tmp_path / "d1" / "none"], BCConfig())
+    assert len(again.u) == len(pairs.u)
+    with pytest.raises(ValueError, match=r"no DAgger labels of lnllnl in .*d1"):
         labels_only_pairs([CAR, Design.from_name("lnllnl")], [tmp_path / "d1"], BCConfig())
     with pytest.raises(ValueError, match="no DAgger labels of wnwwnw in no directory"):
         labels_only_pairs([CAR], [], BCConfig())
