@@ -40,21 +40,22 @@ def plot(rows: dict[str, dict[str, float]], out: Path, title: str = "") -> None:
     import matplotlib.pyplot as plt
 
     labels = list(rows)
-    fig, axes = plt.subplots(1, len(TARGETS), figsize=(3.0 * len(TARGETS), 3.8), sharey=False)
+    ys = list(range(len(labels)))[::-1]  # the first policy on top
+    fig, axes = plt.subplots(1, len(TARGETS), figsize=(2.6 * len(TARGETS) + 1.5, 1.2 + 0.32 * len(labels)),
+                             sharey=True)
     for ax, (name, target) in zip(axes, TARGETS.items(), strict=True):
         values = [rows[k][name] for k in labels]
-        bars = ax.bar(range(len(labels)), values,
-                      color=["tab:green" if v >= target else "tab:orange" for v in values])
-        ax.axhline(target, color="k", linestyle="--", linewidth=1, label=f"target {target:g}")
-        for bar, v in zip(bars, values, strict=True):
-            ax.annotate(f"{v:.3f}", (bar.get_x() + bar.get_width() / 2, v), ha="center", va="bottom", fontsize=7)
+        ax.barh(ys, values, color=["tab:green" if v >= target else "tab:orange" for v in values])
+        ax.axvline(target, color="k", linestyle="--", linewidth=1)
         lo, hi = min([*values, target]), max([*values, target])
-        pad = max(0.02, 0.25 * (hi - lo))
-        ax.set_ylim(lo - pad, hi + pad)
-        ax.set_xticks(range(len(labels)), labels, rotation=40, ha="right", fontsize=7)
-        ax.set_title(name, fontsize=9)
-        ax.legend(fontsize=7, loc="lower right")
-        ax.grid(axis="y", alpha=0.3)
+        pad = max(0.02, 0.3 * (hi - lo))
+        ax.set_xlim(lo - pad, hi + pad)
+        for y, v in zip(ys, values, strict=True):
+            ax.annotate(f"{v:.4f}", (v, y), xytext=(2, 0), textcoords="offset points", va="center", fontsize=7)
+        ax.set_title(f"{name}\n(target {'above ' if target == 0 else ''}{target:g})", fontsize=9)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(ys, labels, fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

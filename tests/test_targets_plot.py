@@ -28,7 +28,7 @@ def test_figures_and_the_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     out = tmp_path / "targets.png"
     assert main([str(out), f"first={a}", f"second={b}"]) == 0
     image = matplotlib.image.imread(out)
-    assert image.shape[0] > 300 and image.shape[1] > 1000
+    assert image.shape[0] > 150 and image.shape[1] > 1000  # five panels side by side
     assert "second: 12 training designs 0.700, 132 transfer designs 0.620" in capsys.readouterr().out
 
 
