@@ -14,6 +14,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from policy.window_plot import save_figure, split_label
+
 __all__ = ["TARGETS", "figures", "plot", "main"]
 
 TARGETS = {"12 training designs": 0.71, "132 transfer designs": 0.61, "hexapod llllll": 0.73, "car wnwwnw": 0.80,
@@ -58,10 +60,7 @@ def plot(rows: dict[str, dict[str, float]], out: Path, title: str = "") -> None:
     axes[0].set_yticks(ys, labels, fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    save_figure(fig, out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,13 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rows = {}
     for spec in args.policies:
-        label, sep, path = spec.rpartition("=")
-        if not sep or not label:
-            p.error(f"{spec!r}: give LABEL=FILE")
         try:
-            rows[label] = figures(json.loads(Path(path).read_text()))
+            label, path = split_label(spec)
+            rows[label] = figures(json.loads(path.read_text()))
         except (OSError, ValueError, KeyError) as exc:
-            p.error(f"{path}: {exc}")
+            p.error(f"{spec}: {exc}")
     plot(rows, args.out, args.title)
     for label, row in rows.items():
         print(f"{label}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()))

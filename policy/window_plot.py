@@ -15,13 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from modules_hw.design import design_set
 from policy.goals import TEST_GOAL_NAMES
 
-__all__ = ["teacher_series", "policy_series", "plot", "main"]
+__all__ = ["teacher_series", "policy_series", "plot", "split_label", "save_figure", "main"]
 
 Series = tuple[np.ndarray, np.ndarray]
 """(V per window, V per goal), means over designs."""
@@ -68,10 +69,25 @@ def plot(series: dict[str, Series], out: Path, title: str) -> None:
         ax.grid(alpha=0.3)
     by_window.legend(fontsize=8, loc="lower left")
     fig.suptitle(title)
+    save_figure(fig, out)
+
+
+def save_figure(fig: Any, out: Path) -> None:
+    """Lay out ``fig``, write it to the PNG ``out`` (its directory made) and close it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def split_label(spec: str) -> tuple[str, Path]:
+    """``LABEL=FILE`` as (label, path); ValueError naming the spec when either part is missing."""
+    label, sep, path = spec.rpartition("=")
+    if not sep or not label or not path:
+        raise ValueError(f"{spec!r}: give LABEL=FILE")
+    return label, Path(path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,11 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     names = design_set(args.designs)
     series: dict[str, Series] = {}
     for spec, read in [(t, teacher_series) for t in args.teacher] + [(s, policy_series) for s in args.policies]:
-        label, sep, path = spec.rpartition("=")
-        if not sep or not label:
-            p.error(f"{spec!r}: give LABEL=FILE")
         try:
-            series[label] = read(Path(path), names)
+            label, path = split_label(spec)
+            series[label] = read(path, names)
         except (OSError, ValueError, KeyError) as exc:
             p.error(str(exc))
     if not series:
