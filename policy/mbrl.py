@@ -572,9 +572,11 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones
 start; the cloning budget, whether it clones mirror pairs, the MPC runs at all and how many iterations' runs
-it clones; whether and how much the student's states are relabelled and whether the labels are checked in the
-simulator; whether a cloning that scores lower than the best policy before it replaces it). The sizes
-of the networks, the cost and everything an earlier stage's results depend on stay fixed."""
+it clones; whether and how much the student's states are relabelled, whether the labels are checked in the
+simulator and whether (and how) the search in the simulator makes them instead of the MPC teacher;
+whether a cloning that scores lower than the best policy before it replaces it). The sizes of the networks,
+the cost and everything an earlier stage's results depend on stay fixed, and a run with no model
+(:attr:`~policy.mbrl_config.MBRLConfig.model_free`) may not go on with one."""
 
 RESUME_MAY_CHANGE = ("threads", "collect.workers", "trajopt.workers", "eval.workers")
 """Settings any resume may change: how the work is spread over the cores. Rollouts, MPC runs and evaluations
