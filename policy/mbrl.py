@@ -291,8 +291,10 @@ class Loop:
                 "bc_first_iteration": its[0]}
 
     def dagger_dirs(self, iterations: Iterable[int]) -> list[Path]:
-        """The label directories of those of ``iterations`` whose ``dagger`` stage has finished."""
-        return [self.dagger_path(k) for k in iterations if self.run.done(f"dagger_{k}")]
+        """The label directories of those of ``iterations`` whose ``dagger`` stage has finished, then the
+        config's ``dagger.label_dirs`` (labels made elsewhere)."""
+        own = [self.dagger_path(k) for k in iterations if self.run.done(f"dagger_{k}")]
+        return own + [Path(p) for p in self.cfg.dagger.label_dirs]
 
     def cloning_pairs(self, iterations: Iterable[int]) -> list[Any]:
         """Every design's behaviour-cloning pairs (:class:`policy.bc.BCData`) from the MPC runs of ``iterations``
@@ -498,7 +500,7 @@ def resolved_config_text(config_path: Path) -> str:
     if len(chain) == 1 and absolute == data:
         return Path(config_path).read_text()  # kept as written, comments included
     done = [f"its settings merged over those of {' <- '.join(str(c) for c in chain[1:])}"] if len(chain) > 1 else []
-    done += ["its init_policy as an absolute path"] if absolute != data else []
+    done += ["its init_policy and label_dirs as absolute paths"] if absolute != data else []
     return dump_toml(absolute, f"{config_path}, resolved: {'; '.join(done)}.\nKeys: policy/mbrl_config.py.")
 
 
@@ -567,7 +569,7 @@ EXTEND_MAY_CHANGE = ("model.nll_beta", "model.refit_steps", "model.refit_max_sec
                      "bc.keep_best", "bc.mpc_runs",
                      "dagger.runs_per_design", "dagger.every", "dagger.repeat",
                      "dagger.zero_seeds", "dagger.verify", "dagger.search", "dagger.search_std",
-                     "dagger.search_tail", "dagger.start_noise_share")
+                     "dagger.search_tail", "dagger.start_noise_share", "dagger.label_dirs")
 """Settings an extension may change: they govern only the stages of the iterations to come (the model refits;
 periodic and gait rollouts missing from ``RUN/data/periodic`` and ``RUN/data/gait`` are collected before the
 next model stage; the number of MPC runs per design, their DDP iterations and where the resampled ones

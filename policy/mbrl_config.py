@@ -340,6 +340,10 @@ class DaggerConfig:
     search_tail: int = 0
     """The check's branches go on this many steps more with the student driving and are scored as a whole
     (0: the 10-step window alone)."""
+    label_dirs: tuple[str, ...] = ()
+    """Label directories made elsewhere (``python -m policy.dagger --out DIR``, another run's ``iterN/dagger``)
+    that every cloning of the run takes beside its own iterations' labels, e.g. the earlier rounds of a search
+    the run goes on from. A relative path is taken from the directory of the config file that sets it."""
     start_noise_share: float = 0.0
     """This share of the student's runs starts from a perturbed rest pose (the start noise of ``robotd eval
     --start-noise``, seeds of 1000 and up, so never an evaluation start), the rest from the settled one."""
@@ -451,6 +455,10 @@ def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
             if not isinstance(value, dict):
                 raise TrainConfigError(f"{where}: [{name}] must be a table")
             kwargs[name] = _build(type(default), value, f"{where} [{name}]")
+        elif name == "label_dirs":
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise TrainConfigError(f"{where}: {name} must be a list of strings, got {value!r}")
+            kwargs[name] = tuple(value)
         elif isinstance(default, tuple):
             if isinstance(value, list):
                 kwargs[name] = tuple(value)
@@ -557,6 +565,7 @@ def with_absolute_paths(data: dict[str, Any], chain: list[Path], where: str) -> 
     """``data`` (settings of :func:`resolve_toml`) with ``init_policy`` an absolute path: a relative one is
     taken from the directory of the file in the ``base`` chain that sets it. Raise TrainConfigError when
     it is not a checkpoint directory."""
+    data = _absolute_label_dirs(data, chain, where)
     value = data.get("init_policy")
     if not isinstance(value, str) or not value:
         return data
@@ -566,6 +575,28 @@ def with_absolute_paths(data: dict[str, Any], chain: list[Path], where: str) -> 
         raise TrainConfigError(f"{where}: init_policy {value!r} is not a checkpoint directory (no "
                                f"{path / 'manifest.json'})")
     return {**data, "init_policy": str(path)}
+
+
+def _absolute_label_dirs(data: dict[str, Any], chain: list[Path], where: str) -> dict[str, Any]:
+    """``data`` with ``[dagger] label_dirs`` absolute (from the directory of the file that sets them); raise
+    TrainConfigError for one that is not a directory of label files."""
+    dagger = data.get("dagger")
+    if not isinstance(dagger, dict):
+        return data
+    values = dagger.get("label_dirs")
+    if not isinstance(values, list) or not values:
+        return data
+    setter = next((c for c in chain if "label_dirs" in _read_toml(c).get("dagger", {})), chain[0])
+    paths = []
+    for value in values:
+        if not isinstance(value, str):
+            return data  # _build names the bad value
+        path = (setter.parent / value).resolve()
+        if not path.is_dir() or not any(path.glob("*.npz")):
+            raise TrainConfigError(f"{where}: [dagger] label_dirs {value!r} is not a directory of label files "
+                                   f"(no {path}/NAME.npz)")
+        paths.append(str(path))
+    return {**data, "dagger": {**dagger, "label_dirs": paths}}
 
 
 def config_from_dict(data: dict[str, Any], where: str) -> MBRLConfig:

@@ -647,6 +647,17 @@ def test_a_search_run_has_no_model_clones_every_rounds_labels_and_cannot_take_a_
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert [r["iteration"] for r in rows] == ["1", "2"] and "dagger_student_metric" in rows[0]
     assert "mpc_metric" not in rows[0] and (run / "policy" / "manifest.json").exists()
+    # a new run that also clones those two rounds' labels (label_dirs, relative to its config file) has
+    # three rounds' pairs in its first cloning
+    more_labels = search.replace("[dagger]\n", '[dagger]\nlabel_dirs = ["run/iter1/dagger", "run/iter2/dagger"]\n')
+    assert run_from_config(_write(tmp_path / "labels.toml", more_labels.replace("iterations = 2", "iterations = 1")),
+                           tmp_path / "run_labels") == 0
+    first = json.loads((tmp_path / "run_labels" / "stages" / "bc_1.json").read_text())["summary"]["pairs"]
+    assert 2.5 * pairs[0] < first < 3.5 * pairs[0]
+    with pytest.raises(TrainConfigError, match=r"label_dirs 'nowhere' is not a directory of label files"):
+        load_config(_write(tmp_path / "bad.toml", search.replace("[dagger]\n", '[dagger]\nlabel_dirs = ["nowhere"]\n')))
+    with pytest.raises(TrainConfigError, match=r"label_dirs must be a list of strings, got 'run'"):
+        load_config(_write(tmp_path / "bad.toml", search.replace("[dagger]\n", '[dagger]\nlabel_dirs = "run"\n')))
     # an extension may change the search's settings, but not give the model-free run a model
     assert run_from_config(_write(tmp_path / "more.toml", search.replace("iterations = 2", "iterations = 3")
                                   .replace("search_std = 0.3", "search_std = 0.2")), run) == 0
