@@ -455,14 +455,15 @@ def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, 
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
     ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
-    (:func:`verify_labels`, over the metric's 10-step window), ``search``/``search_std`` (:func:`search_plans`:
-    no model; the offsets' seeds are drawn from ``rng`` too) and ``start_noise_share``
+    (:func:`verify_labels`, over the metric's 10-step window; always with ``search``, whose candidates the
+    check chooses between), ``search``/``search_std`` (:func:`search_plans`: no model; the offsets' seeds are
+    drawn from ``rng`` too) and ``start_noise_share``
     (:attr:`DaggerTask.start_noise_share`), ``search_tail`` (:attr:`DaggerTask.search_tail`)."""
     t = cfg.trajopt
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
                        t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds,
-                       verify, search=search, search_std=search_std, search_tail=search_tail,
+                       verify or bool(search), search=search, search_std=search_std, search_tail=search_tail,
                        seed=int(rng.integers(2**31)), start_noise_share=start_noise_share)
             for n in names]
 
@@ -607,9 +608,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"{model}: no model checkpoint (has iteration {args.model_iteration} run its model stage?)")
     names = args.designs.split(",") if args.designs else list(cfg.designs)
     workers = default_workers(args.workers if args.workers is not None else cfg.trajopt.workers)
-    verify = args.verify or bool(args.search)  # the search's candidates are chosen by the check
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
-                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, verify,
+                       args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, args.verify,
                        search=args.search, search_std=args.search_std, start_noise_share=args.start_noise_share,
                        search_tail=args.search_tail)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -623,7 +623,7 @@ def main(argv: list[str] | None = None) -> int:
               f"label {o['seconds_label']:.0f} s, verify {o['seconds_verify']:.0f} s", file=sys.stderr)
     summary = {"run": str(args.run), "model_iteration": args.model_iteration, "policy": str(args.policy),
                "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
-               "zero_seeds": args.zero_seeds, "verify": verify, "search": args.search,
+               "zero_seeds": args.zero_seeds, "verify": tasks[0].verify, "search": args.search,
                "search_std": args.search_std, "start_noise_share": args.start_noise_share,
                "search_tail": args.search_tail, "seed": args.seed, "seconds": time.perf_counter() - tic,
                "designs": outs,

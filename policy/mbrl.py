@@ -266,7 +266,7 @@ class Loop:
         workers = default_workers(self.cfg.trajopt.workers)
         tasks = make_tasks(self.cfg, self.names, np.random.default_rng([self.cfg.seed, i, 20111]),
                            d.runs_per_design, self.model_path(i), student, self.dagger_path(i),
-                           d.every, workers, zero_seeds=d.zero_seeds, verify=d.verify or bool(d.search),
+                           d.every, workers, zero_seeds=d.zero_seeds, verify=d.verify,
                            search=d.search, search_std=d.search_std, start_noise_share=d.start_noise_share,
                            search_tail=d.search_tail)
         self.dagger_path(i).mkdir(parents=True, exist_ok=True)
@@ -607,11 +607,6 @@ def changes_by_first_iteration(run: RunDir, keys: list[str], iterations: int, st
     return dict(sorted(out.items()))
 
 
-def _model_free(config: dict[str, Any]) -> bool:
-    """:attr:`MBRLConfig.model_free` of a config's dict form (a stored one may lack the search keys)."""
-    return bool(config.get("dagger", {}).get("search", 0)) and not config.get("bc", {}).get("mpc_runs", True)
-
-
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
     """Dotted keys (``section.key``, or a top-level key) whose values differ, ``iterations`` left out."""
     out = []
@@ -668,7 +663,7 @@ def check_resume(stored: dict[str, Any], current: dict[str, Any], run_dir: Path)
     if now < before:
         raise TrainConfigError(f"{run_dir} was started with {before} iterations; a resume may add iterations, "
                                f"not drop them ({now} asked)")
-    if _model_free(stored) and not _model_free(current):
+    if config_from_dict(stored, str(run_dir)).model_free and not config_from_dict(current, str(run_dir)).model_free:
         raise TrainConfigError(f"{run_dir} has no model or MPC runs (dagger.search with bc.mpc_runs off); its "
                                "iterations cannot go on with a model: start a new run directory")
     return before, differ
