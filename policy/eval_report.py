@@ -23,14 +23,27 @@ from policy.evaluate import DesignResult
 from policy.goals import TEST_GOAL_NAMES
 from policy.rundir import atomic_path, atomic_write_text
 
-__all__ = ["set_means", "window_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare_table", "box_plot",
+__all__ = ["goal_names", "set_means", "window_means", "to_json", "to_csv", "from_csv", "to_markdown", "compare_table", "box_plot",
            "write_all", "main"]
 
 REFERENCE = {"train": "0.66-0.71", "transfer": "0.59-0.61", "llllll": "0.73", "wnwwnw": "0.80"}
 """The authors' reference results (PAPER_FACTS.md)."""
 
 CSV_HEADER = ("design", "set", "mean", *TEST_GOAL_NAMES, "flipped")
-"""The columns of ``eval.csv`` (:func:`to_csv`, :func:`from_csv`)."""
+"""The columns of ``eval.csv`` (:func:`to_csv`, :func:`from_csv`) on the test goals; on other goals
+(``robotd eval --goals validation``) their names stand in place of the six."""
+
+
+def goal_names(results: Sequence[DesignResult]) -> tuple[str, ...]:
+    """The goals every result ran (the test goals for none); results of different goal sets are refused."""
+    names = {r.goals for r in results}
+    if len(names) > 1:
+        raise ValueError(f"results of different goal sets cannot share a report: {sorted(names)}")
+    return names.pop() if names else TEST_GOAL_NAMES
+
+
+def _header(goals: Sequence[str]) -> list[str]:
+    return ["design", "set", "mean", *goals, "flipped"]
 
 
 def _split(results: Sequence[DesignResult]) -> dict[str, list[DesignResult]]:
@@ -64,7 +77,7 @@ def to_json(results: Sequence[DesignResult]) -> dict[str, Any]:
         return {**out, "per_window": list(r.per_window)} if r.per_window else out
 
     out = {
-        "goals": list(TEST_GOAL_NAMES),
+        "goals": list(goal_names(results)),
         "designs": {r.design: design(r) for r in results},
         "means": set_means(results),
         "min_transfer": min((r.mean for r in _split(results)["transfer"]), default=None),
@@ -76,7 +89,7 @@ def to_json(results: Sequence[DesignResult]) -> dict[str, Any]:
 def to_csv(results: Sequence[DesignResult]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(CSV_HEADER)
+    w.writerow(_header(goal_names(results)))
     train = set(training_designs())
     for r in results:
         w.writerow([r.design, "train" if r.design in train else "transfer", f"{r.mean:.4f}",
@@ -87,39 +100,44 @@ def to_csv(results: Sequence[DesignResult]) -> str:
 def from_csv(text: str, source: str = "eval.csv") -> list[DesignResult]:
     """Read back what :func:`to_csv` wrote (values as written, to 4 decimals)."""
     rows = list(csv.reader(io.StringIO(text)))
-    header = list(CSV_HEADER)
-    if not rows or rows[0] != header:
-        raise ValueError(f"{source}: not an evaluation CSV (expected the header {','.join(header)})")
+    if not rows or rows[0][:3] != list(CSV_HEADER[:3]) or rows[0][-1] != CSV_HEADER[-1] or len(rows[0]) < 5:
+        raise ValueError(f"{source}: not an evaluation CSV (expected the header {','.join(CSV_HEADER)}, "
+                         "or other goals' names in place of the six)")
+    header = rows[0]
+    goals = tuple(header[3:-1])
     out = []
     for n, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
             raise ValueError(f"{source}, line {n}: {len(row)} fields, expected {len(header)}")
         try:
-            per_goal = tuple(float(v) for v in row[3:3 + len(TEST_GOAL_NAMES)])
+            per_goal = tuple(float(v) for v in row[3:-1])
             flipped = int(row[-1])
         except ValueError as e:
             raise ValueError(f"{source}, line {n}: {e}") from None
         if not all(math.isfinite(v) for v in per_goal):
             raise ValueError(f"{source}, line {n}: non-finite metric for {row[0]}")
-        out.append(DesignResult(row[0], per_goal, flipped))
+        out.append(DesignResult(row[0], per_goal, flipped, goals=goals))
     return out
 
 
 def to_markdown(results: Sequence[DesignResult], max_rows: int = 200) -> str:
     """A summary table of the sets, then one row per design."""
     means = set_means(results)
+    test_goals = goal_names(results) == TEST_GOAL_NAMES  # the paper's reference is on the test goals only
     lines = ["| set | designs | mean V | paper reference |", "| --- | ---: | ---: | --- |"]
     for name, rs in _split(results).items():
         if rs:
-            lines.append(f"| {name} | {len(rs)} | {means[name]:.3f} | {REFERENCE[name]} |")
+            reference = REFERENCE[name] if test_goals else "none (not the test goals)"
+            lines.append(f"| {name} | {len(rs)} | {means[name]:.3f} | {reference} |")
     by_window = window_means(results)
     if by_window:  # steps 0-10, 10-20, ... of every test run
         n = len(next(iter(by_window.values())))
         lines += ["", "| set | " + " | ".join(f"window {k + 1}" for k in range(n)) + " |",
                   "| --- | " + " | ".join("---:" for _ in range(n)) + " |"]
         lines += [f"| {name} | " + " | ".join(f"{v:.3f}" for v in vs) + " |" for name, vs in by_window.items()]
-    lines += ["", "| design | set | mean | " + " | ".join(TEST_GOAL_NAMES) + " | flipped |",
-              "| --- | --- | ---: | " + " | ".join("---:" for _ in TEST_GOAL_NAMES) + " | ---: |"]
+    goals = goal_names(results)
+    lines += ["", "| design | set | mean | " + " | ".join(goals) + " | flipped |",
+              "| --- | --- | ---: | " + " | ".join("---:" for _ in goals) + " | ---: |"]
     train = set(training_designs())
     for r in sorted(results, key=lambda r: (r.design not in train, -r.mean))[:max_rows]:
         cells = " | ".join(f"{v:.2f}" for v in r.per_goal)
@@ -199,6 +217,10 @@ def main(argv: list[str] | None = None) -> int:
             by_policy[label] = from_csv(path.read_text(), str(path))
         except ValueError as e:
             p.error(str(e))
+    try:
+        goal_names([r for rs in by_policy.values() for r in rs])
+    except ValueError as e:
+        p.error(str(e))
     print(compare_table(by_policy), end="")
     if args.png is not None:
         box_plot(by_policy, args.png)

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from modules_hw.design import Design
-from policy.goals import DEFAULT_LIMITS, GoalLimits, test_goal_velocities, velocity_to_displacement
+from policy.goals import DEFAULT_LIMITS, TEST_GOAL_NAMES, GoalLimits, goal_set, velocity_to_displacement
 
 if TYPE_CHECKING:
     from sim_backend.env import SimConfig
@@ -125,12 +125,19 @@ class DesignResult:
     design: str
     """The design's label (6-letter name)."""
     per_goal: tuple[float, ...]
-    """V per test goal, in ``TEST_GOAL_NAMES`` order."""
+    """V per goal, in ``goals`` order."""
     flipped: int
     """Number of test runs in which the robot flipped."""
     per_window: tuple[float, ...] = ()
     """V per 10-step window in time order, mean over the test goals: whether the metric holds up
     over a run (empty for results read back from an ``eval.csv``)."""
+    goals: tuple[str, ...] = TEST_GOAL_NAMES
+    """Names of the goals run (:func:`policy.goals.goal_set`): the six test goals unless
+    ``EvalSettings.goals`` chose the validation goals."""
+
+    def __post_init__(self) -> None:
+        if len(self.per_goal) != len(self.goals):
+            raise ValueError(f"{self.design}: {len(self.per_goal)} goal values for {len(self.goals)} goals")
 
     @property
     def mean(self) -> float:
@@ -153,10 +160,22 @@ class EvalSettings:
     run starts from the same settled rest pose, the simulation is deterministic and ``seed`` changes nothing."""
     seed: int = 0
     """With ``start_noise``: seed of the first test goal's start draw (+1 per goal)."""
+    goals: str = "test"
+    """The goal set (:data:`policy.goals.GOAL_SETS`): ``"test"``, the paper's six test goals, or
+    ``"validation"``, held-out goals on the same scale for choosing among policies without
+    touching the test figures."""
+    goal_count: int = 12
+    """With ``goals = "validation"``: how many."""
+    goal_seed: int = 0
+    """With ``goals = "validation"``: the seed they are drawn from."""
     sim: SimConfig | None = None
     """The simulated world (None: ``SimConfig()``, rigid contacts); a training run evaluates in its
     ``[sim]`` world, ``robotd eval`` in the world the policy was trained in unless told otherwise, e.g.
     soft contacts (``SimConfig(contact_stiffness=3e4)``) to see how much a policy depends on the contact model."""
+
+    def goal_set(self) -> tuple[tuple[str, ...], np.ndarray]:
+        """(names, velocities ``[k, 3]``) of the goals each design runs."""
+        return goal_set(self.goals, self.limits, self.goal_count, self.goal_seed)
 
     def world(self) -> SimConfig:
         """The simulator settings the runs use."""
@@ -166,13 +185,13 @@ class EvalSettings:
 
 
 def evaluate_design(design: Design, controller: Controller, settings: EvalSettings) -> DesignResult:
-    """Run the six test goals on ``design`` in PyBullet and score each."""
+    """Run the goals of ``settings`` (the six test goals by default) on ``design`` in PyBullet and score each."""
     from sim_backend.env import ModularEnv
 
     scores: list[float] = []
     windows: list[np.ndarray] = []
     flips = 0
-    goals = test_goal_velocities(settings.limits)
+    names, goals = settings.goal_set()
     with ModularEnv(design, start_noise=settings.start_noise, config=settings.sim) as env:
         for k, goal in enumerate(goals):
             states = env.reset(seed=settings.seed + k)
@@ -189,7 +208,8 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
             flips += int(flipped)
             windows.append(window_matching(np.array(base), goal, env.dt))
             scores.append(float(np.mean(windows[-1])))
-    return DesignResult(design.label(), tuple(scores), flips, tuple(float(v) for v in np.mean(windows, axis=0)))
+    return DesignResult(design.label(), tuple(scores), flips, tuple(float(v) for v in np.mean(windows, axis=0)),
+                        names)
 
 
 def runner_controller(runner: Any) -> Controller:

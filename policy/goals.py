@@ -14,6 +14,13 @@ Training goals (PAPER_FACTS.md): uniform heading, speed biased toward the
 maximum, turning rate normal with a standard deviation of 0.3 of the
 maximum. The six test goals are +x, +y, +yaw, -x, -y, -yaw at 75% of the
 maximum.
+
+Validation goals (not the paper's) are held-out goals on the same scale:
+the six test goals are the six poles of the sphere of radius 0.75 in
+normalised velocity (vx / max_speed, vy / max_speed, wz / max_yaw_rate);
+validation goals are seeded random points of that sphere, most of them
+moving and turning at once. Choosing among policies on these instead of the
+test goals keeps the test figures unbiased by the choice.
 """
 
 from __future__ import annotations
@@ -29,6 +36,9 @@ __all__ = [
     "velocity_to_displacement",
     "displacement_to_velocity",
     "test_goal_velocities",
+    "validation_goal_velocities",
+    "goal_set",
+    "GOAL_SETS",
     "sample_goal_velocities",
 ]
 
@@ -91,6 +101,34 @@ def test_goal_velocities(limits: GoalLimits = DEFAULT_LIMITS, fraction: float = 
 
 
 test_goal_velocities.__test__ = False  # type: ignore[attr-defined]  # not a pytest test
+
+
+def validation_goal_velocities(
+    limits: GoalLimits = DEFAULT_LIMITS, n: int = 12, seed: int = 0, fraction: float = 0.75
+) -> np.ndarray:
+    """``n`` held-out goals ``[n, 3]``: uniform random points of the sphere on which the test goals are the
+    poles (radius ``fraction`` in velocity normalised by the limits), drawn from ``seed``."""
+    if n < 1:
+        raise ValueError(f"need at least one validation goal, got {n}")
+    direction = np.random.default_rng(seed).normal(size=(n, 3))
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    scale = fraction * np.array([limits.max_speed, limits.max_speed, limits.max_yaw_rate])
+    return direction * scale
+
+
+GOAL_SETS: tuple[str, ...] = ("test", "validation")
+"""The goal sets an evaluation can run: the paper's six test goals, or :func:`validation_goal_velocities`."""
+
+
+def goal_set(
+    name: str, limits: GoalLimits = DEFAULT_LIMITS, n: int = 12, seed: int = 0
+) -> tuple[tuple[str, ...], np.ndarray]:
+    """(names, velocities ``[k, 3]``) of the goal set ``name`` (``n`` and ``seed``: validation goals only)."""
+    if name == "test":
+        return TEST_GOAL_NAMES, test_goal_velocities(limits)
+    if name == "validation":
+        return tuple(f"v{k + 1}" for k in range(n)), validation_goal_velocities(limits, n, seed)
+    raise ValueError(f"unknown goal set {name!r}: expected one of {', '.join(GOAL_SETS)}")
 
 
 def sample_goal_velocities(

@@ -40,7 +40,10 @@ def teacher_series(path: Path, names: list[str]) -> Series:
 
 def policy_series(path: Path, names: list[str]) -> Series:
     """Means over ``names`` of a ``robotd eval --json`` output."""
-    designs = json.loads(path.read_text())["designs"]
+    data = json.loads(path.read_text())
+    if tuple(data.get("goals", TEST_GOAL_NAMES)) != TEST_GOAL_NAMES:
+        raise ValueError(f"{path}: not an evaluation on the six test goals (goals {data['goals']})")
+    designs = data["designs"]
     missing = [n for n in names if n not in designs or "per_window" not in designs[n]]
     if missing:
         raise ValueError(f"{path}: no windows for {', '.join(missing)} (robotd eval --json on those designs)")

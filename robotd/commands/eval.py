@@ -7,6 +7,7 @@
     robotd eval --policy runs/cpu/policy --designs train --also hc-mlp=runs/cpu/hc_mlp/policy
     robotd eval --policy robotd/assets/policy --designs train --no-mirror-average
     robotd eval --policy robotd/assets/policy --designs train --contact-stiffness 30000
+    robotd eval --policy runs/a/policy --designs train --goals validation --goal-count 24 --json
 
 Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
 the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each
@@ -20,6 +21,12 @@ The runs simulate the world the policy was trained in (its manifest's
 ``--contact-stiffness N`` evaluates with soft ground contacts of N N/m
 instead (0: rigid): how much does the policy depend on the contact model?
 The world used is printed to stderr.
+
+``--goals validation`` runs held-out goals instead of the test goals
+(``policy.goals.validation_goal_velocities``: ``--goal-count`` seeded random
+points, from ``--goal-seed``, of the sphere whose poles are the six test
+goals): a figure to choose among policies by, so that the test goals'
+figures stay free of the choice.
 """
 
 from __future__ import annotations
@@ -49,6 +56,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "vmax) instead of the same settled one; --seed picks the draw")
     p.add_argument("--seed", type=int, default=None,
                    help="with --start-noise: seed of the first test goal's start draw (default 0)")
+    p.add_argument("--goals", choices=("test", "validation"), default="test",
+                   help="the paper's six test goals (default), or held-out validation goals on the same scale "
+                        "for choosing among policies")
+    p.add_argument("--goal-count", type=int, default=None,
+                   help="with --goals validation: how many goals (default 12)")
+    p.add_argument("--goal-seed", type=int, default=None,
+                   help="with --goals validation: the seed the goals are drawn from (default 0)")
     p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                    help="average each action with the mirror image of the action for the mirrored situation "
                         "(policy.runtime.PolicyRunner.act); default: the checkpoint's inference.mirror_average")
@@ -111,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
     if args.seed is not None and not args.start_noise:
         raise ConfigError("--seed changes nothing without --start-noise: every test run starts from the same "
                           "settled rest pose and the simulation is deterministic")
+    if args.goals == "test" and (args.goal_count is not None or args.goal_seed is not None):
+        raise ConfigError("--goal-count and --goal-seed choose validation goals: give them with --goals validation")
+    if args.goal_count is not None and args.goal_count < 1:
+        raise ConfigError(f"--goal-count must be at least 1, got {args.goal_count}")
     names = _designs(args.designs)
     policies = {"policy": args.policy, **_others(args.also)}
     manifests = {label: read_manifest(path, kind="policy")  # a clear error before any simulation starts
@@ -119,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"evaluating with {sim.describe()}"
           f"{'' if args.contact_stiffness is not None else ' (the world the policy was trained in)'}",
           file=sys.stderr)
-    settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0, sim=sim)
+    settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0, sim=sim,
+                            goals=args.goals, goal_count=args.goal_count or 12, goal_seed=args.goal_seed or 0)
     workers = default_workers(args.workers)
     results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average), settings, workers,
                                        not args.quiet)
@@ -132,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
         if label != "policy":
             eval_report.write_all(res, args.out / label)
     if args.json:
-        out = {label: eval_report.to_json(res) for label, res in results.items()}
+        velocities = [[round(float(v), 6) for v in goal] for goal in settings.goal_set()[1]]
+        out = {label: {**eval_report.to_json(res), "goal_velocities": velocities} for label, res in results.items()}
         json.dump(out["policy"] if len(out) == 1 else out, sys.stdout, indent=1)
         print()
     else:
