@@ -358,13 +358,25 @@ class Loop:
         """``policy``'s figures on the per-iteration designs, its report written to ``out``:
         ``policy_metric_<set>``, the paper's test from rest, and with ``eval.start_noise_seeds`` N > 0
         ``policy_noise_metric_<set>``, the mean of N evaluations from perturbed rest poses (seeds 0, 6, ...),
-        and ``policy_select_<set>``, the mean over all 1 + N start sets (what :func:`selection_figure` takes)."""
+        and ``policy_select_<set>``, the mean over all 1 + N start sets (what :func:`selection_figure` takes).
+        With ``eval.validation_goals`` the start sets run the validation goals instead (the test goals from
+        rest alone): ``policy_val_metric_<set>`` from rest, ``policy_val_noise_metric_<set>`` and
+        ``policy_select_<set>`` as before."""
         names = design_set(self.cfg.eval.designs)
         results = _evaluate(policy, names, self.cfg, self.progress)
         eval_report.write_all(results, out)
         figures = {f"policy_metric_{k}": v for k, v in eval_report.set_means(results).items()}
-        n = self.cfg.eval.start_noise_seeds
-        if n:
+        n, goals = self.cfg.eval.start_noise_seeds, self.cfg.eval.validation_goals
+        if goals:
+            val = [eval_report.set_means(_evaluate(policy, names, self.cfg, self.progress, start_seed=start,
+                                                  validation_goals=goals))
+                   for start in [None, *(6 * k for k in range(n))]]
+            for s, rest in val[0].items():
+                figures[f"policy_val_metric_{s}"] = rest
+                if n:
+                    figures[f"policy_val_noise_metric_{s}"] = float(np.mean([m[s] for m in val[1:]]))
+                figures[f"policy_select_{s}"] = float(np.mean([m[s] for m in val]))
+        elif n:
             noisy = [eval_report.set_means(_evaluate(policy, names, self.cfg, self.progress, start_seed=6 * k))
                      for k in range(n)]
             for key, rest in list(figures.items()):
@@ -449,16 +461,19 @@ def _run_scores(data: TrajData) -> list[float]:
 
 
 def _evaluate(policy: Path, names: list[str], cfg: MBRLConfig, progress: bool,
-              start_seed: int | None = None) -> list[Any]:
-    """The test goals on ``names``: from the settled rest pose, or from perturbed ones drawn from ``start_seed``."""
+              start_seed: int | None = None, validation_goals: int = 0) -> list[Any]:
+    """The test goals (or ``validation_goals`` validation goals, seed 0) on ``names``: from the settled rest
+    pose, or from perturbed ones drawn from ``start_seed``."""
     settings = EvalSettings(windows=cfg.eval.windows, start_noise=start_seed is not None, seed=start_seed or 0,
-                            sim=cfg.sim.world())
+                            sim=cfg.sim.world(), goals="validation" if validation_goals else "test",
+                            goal_count=validation_goals or 12)
     return evaluate_designs(names, CheckpointPolicy(policy), settings, default_workers(cfg.eval.workers), progress)
 
 
 def selection_figure(figures: dict[str, Any]) -> float:
     """What ``bc.keep_best`` and the export compare of an evaluation stage's figures: the mean over all start
-    sets (``policy_select_all``) with ``eval.start_noise_seeds``, the from-rest metric otherwise."""
+    sets (``policy_select_all``) with ``eval.start_noise_seeds`` or ``eval.validation_goals``, the from-rest
+    metric otherwise."""
     return float(figures.get("policy_select_all", figures["policy_metric_all"]))
 
 

@@ -380,11 +380,18 @@ class EvalConfig:
     and the exported iteration are chosen on the mean over all 1 + N start sets instead of the six runs from
     rest alone, whose figure moves by 0.02 between clonings of the same quality (docs/policy_report.md). 0:
     the from-rest metric alone. Fixed for a run's life: every evaluation it compares must have the same."""
+    validation_goals: int = 0
+    """Not in the paper: N > 0 chooses (``bc.keep_best``, the exported iteration) on N validation goals
+    (``robotd eval --goals validation --goal-count N``, seed 0), from rest and from the ``start_noise_seeds``
+    start sets, instead of on the test goals, so that the test figures a run reports are free of its own
+    choices. The test goals from rest are still run and reported. 0: choose on the test goals. Fixed for a
+    run's life."""
 
     def __post_init__(self) -> None:
-        if self.windows < 1 or self.workers < 0 or self.start_noise_seeds < 0:
-            raise TrainConfigError(f"[eval]: windows must be at least 1 and workers and start_noise_seeds 0 or "
-                                   f"more, got {self.windows!r}, {self.workers!r}, {self.start_noise_seeds!r}")
+        if self.windows < 1 or self.workers < 0 or self.start_noise_seeds < 0 or self.validation_goals < 0:
+            raise TrainConfigError(f"[eval]: windows must be at least 1 and workers, start_noise_seeds and "
+                                   f"validation_goals 0 or more, got {self.windows!r}, {self.workers!r}, "
+                                   f"{self.start_noise_seeds!r}, {self.validation_goals!r}")
 
 
 @dataclass(frozen=True)

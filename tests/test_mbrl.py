@@ -17,6 +17,7 @@ import pytest
 
 from modules_hw.design import Design
 from policy.bc import bc_pairs
+from policy.goals import TEST_GOAL_NAMES
 from policy.mbrl import run_from_config
 from policy.mbrl_config import (
     BCConfig,
@@ -535,6 +536,55 @@ def test_keep_best_with_start_noise_seeds_compares_the_mean_over_every_start_set
     assert float(row["policy_noise_metric_all"]) == pytest.approx(0.6) and row["kept_best"] == "0"
 
 
+def test_keep_best_with_validation_goals_chooses_on_them_not_on_the_test_goals(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    import policy.mbrl as mbrl
+    from modules_hw.catalog import DEFAULT_CATALOG
+    from policy.checkpoint import make_manifest, save_checkpoint
+    from policy.evaluate import DesignResult
+    from policy.policy_net import build_policy
+    from policy.rundir import RunDir
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY + "start_noise_seeds = 1\nvalidation_goals = 5\n"))
+    assert cfg.eval.validation_goals == 5
+    for k, name in enumerate(("init", "run/iter1/policy")):
+        torch.manual_seed(k)
+        save_checkpoint(tmp_path / name, build_policy(DEFAULT_CATALOG, cfg.bc.gnn()),
+                        make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(), dt=1 / 12, trained=True,
+                                      note=name))
+    # on the test goals the init policy is ahead (0.7 against 0.6); on the validation goals the cloning is
+    scores = {("init", None, 0): 0.7, ("init", None, 5): 0.5, ("init", 0, 5): 0.4,
+              ("run/iter1/policy", None, 0): 0.6, ("run/iter1/policy", None, 5): 0.55,
+              ("run/iter1/policy", 0, 5): 0.45}
+    seen = []
+
+    def fake_evaluate(path: Path, names: list[str], *_: object, start_seed: int | None = None,
+                      validation_goals: int = 0) -> list[DesignResult]:
+        seen.append((str(path.relative_to(tmp_path)), start_seed, validation_goals))
+        goals = tuple(f"v{k + 1}" for k in range(validation_goals)) if validation_goals else TEST_GOAL_NAMES
+        return [DesignResult(n, (scores[seen[-1]],) * len(goals), 0, goals=goals) for n in names]
+
+    monkeypatch.setattr(mbrl, "_evaluate", fake_evaluate)
+    run = RunDir(tmp_path / "run")
+    loop = mbrl.Loop(replace(cfg, init_policy=str(tmp_path / "init"), bc=replace(cfg.bc, keep_best=True)), run,
+                     progress=False)
+    init = run.run_stage("eval_0", loop.evaluate_init)
+    # the test goals from rest (reported), then the validation goals from rest and from the one start draw
+    assert [(s, g) for _, s, g in seen] == [(None, 0), (None, 5), (0, 5)]
+    assert init["policy_metric_all"] == pytest.approx(0.7) and init["policy_val_metric_all"] == pytest.approx(0.5)
+    assert init["policy_val_noise_metric_all"] == pytest.approx(0.4)
+    assert init["policy_select_all"] == pytest.approx(0.45) and "policy_noise_metric_all" not in init
+    first = run.run_stage("eval_1", lambda: loop.evaluate(1))
+    assert first["kept_best"] == 0  # lower on the test goals, yet it stays
+    assert first["policy_metric_all"] == pytest.approx(0.6)
+    assert first["policy_select_all"] == pytest.approx(0.5)
+    assert mbrl.best_iteration(run, 1) == 1
+    row = next(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    assert float(row["policy_val_metric_all"]) == pytest.approx(0.55) and row["kept_best"] == "0"
+
+
 def test_an_extensions_changes_apply_from_the_first_stage_they_govern_not_run_yet(tmp_path: Path) -> None:
     from policy.mbrl import changes_by_first_iteration
     from policy.rundir import RunDir
@@ -706,7 +756,8 @@ BAD_CONFIGS = [
     ("[collect]\ngait_per_joint = 1.5\n", r"\[collect\]: gait_per_joint must be a int, got 1\.5"),
     ("[dagger]\nzero_seeds = 1\n", r"\[dagger\]: zero_seeds must be a bool, got 1"),
     ("[dagger]\nverify = \"yes\"\n", r"\[dagger\]: verify must be a bool, got .yes."),
-    ("[eval]\nstart_noise_seeds = -1\n", r"\[eval\]: .*start_noise_seeds 0 or more, got 4, 0, -1"),
+    ("[eval]\nstart_noise_seeds = -1\n", r"\[eval\]: .*start_noise_seeds and validation_goals 0 or more, got 4, 0, -1"),
+    ("[eval]\nvalidation_goals = -3\n", r"\[eval\]: .*validation_goals 0 or more, got 4, 0, 0, -3"),
     ("[dagger]\nevery = 0\n", r"\[dagger\]: runs_per_design must be 0 \(off\) or more and every"),
     ("[model]\nnll_beta = 1.5\n", r"model\.nll_beta must lie in \[0, 1\], got 1\.5"),
     ("[bc]\ndata_iterations = -2\n", r"bc\.data_iterations must be 0 \(all\) or more, got -2"),
