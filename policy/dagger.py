@@ -332,13 +332,19 @@ def dagger_pairs(data: DaggerData, cfg: BCConfig, limits: GoalLimits = DEFAULT_L
 
 def with_dagger_pairs(data: list[Any], dirs: list[Path], cfg: BCConfig, repeat: int = 1) -> list[Any]:
     """``data`` (one :class:`policy.bc.BCData` per design) with the DAgger pairs of ``dirs`` appended per design,
-    each ``repeat`` times (oversampled: every step samples a design's pairs uniformly)."""
+    each ``repeat`` times (oversampled: every step samples a design's pairs uniformly). A directory may hold
+    some of the designs only (e.g. more labels of one design, ``python -m policy.dagger --designs``); one that
+    holds none of them is an error naming it."""
     if repeat < 1:
         raise ValueError(f"repeat must be at least 1, got {repeat}")
+    names = [d.design.label() for d in data]
+    for p in dirs:
+        if not any((Path(p) / f"{n}.npz").exists() for n in names):
+            raise FileNotFoundError(f"{p}: no DAgger labels for any of {', '.join(names)}")
     out = []
-    for d in data:
-        name = d.design.label()
-        extra = [dagger_pairs(load_dagger_dir(p, [name])[name], cfg) for p in dirs] * repeat
+    for d, name in zip(data, names, strict=True):
+        extra = [dagger_pairs(load_dagger(Path(p) / f"{name}.npz"), cfg) for p in dirs
+                 if (Path(p) / f"{name}.npz").exists()] * repeat
         out.append(_concat_pairs([d, *extra]))
     return out
 

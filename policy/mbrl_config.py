@@ -343,7 +343,8 @@ class DaggerConfig:
     label_dirs: tuple[str, ...] = ()
     """Label directories made elsewhere (``python -m policy.dagger --out DIR``, another run's ``iterN/dagger``)
     that every cloning of the run takes beside its own iterations' labels, e.g. the earlier rounds of a search
-    the run goes on from. A relative path is taken from the directory of the config file that sets it."""
+    the run goes on from. A relative path is taken from the directory of the config file that sets it. A
+    directory may hold some of the training designs only (e.g. more labels of the hexapod)."""
     start_noise_share: float = 0.0
     """This share of the student's runs starts from a perturbed rest pose (the start noise of ``robotd eval
     --start-noise``, seeds of 1000 and up, so never an evaluation start), the rest from the settled one."""

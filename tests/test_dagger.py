@@ -176,6 +176,15 @@ def test_merged_pairs_append_each_design_s_labels_repeat_times(car_runs, tmp_pat
     np.testing.assert_allclose(merged.u[5:11].numpy(), merged.u[11:17].numpy())
     with pytest.raises(ValueError, match="repeat must be at least 1"):
         with_dagger_pairs([mpc], [tmp_path], cfg, repeat=0)
+    # a directory holding another design's labels alone adds nothing to this one; one with none is refused
+    other = BCData(Design.from_name("llllll"), torch.zeros(4, PolicyLayout.of(Design.from_name("llllll")).in_dim),
+                   torch.zeros(4, 18), torch.ones(4, 18), torch.ones(4, 18),
+                   torch.ones(PolicyLayout.of(Design.from_name("llllll")).in_dim))
+    both = with_dagger_pairs([mpc, other], [tmp_path], cfg)
+    assert [len(x) for x in both] == [5 + 6, 4]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="empty: no DAgger labels for any of wnwwnw, llllll"):
+        with_dagger_pairs([mpc, other], [tmp_path, tmp_path / "empty"], cfg)
 
 
 def test_a_snapshot_restores_the_world_and_the_clock() -> None:
