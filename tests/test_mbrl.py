@@ -943,7 +943,7 @@ def test_shipped_configs_load(tmp_path: Path) -> None:
         from_policy, iterations=4,
         dagger=replace(from_policy.dagger, search=8, search_std=0.15, start_noise_share=0.5),
         bc=replace(from_policy.bc, mpc_runs=False, steps=500, lr=0.0005),
-        eval=replace(from_policy.eval, start_noise_seeds=4))
+        eval=replace(from_policy.eval, start_noise_seeds=4, validation_goals=12))
     assert searched.model_free and not more.model_free
     from_policy_names = ("cpu_soft_from_policy.toml", "cpu_soft_from_policy_verify.toml",
                          "cpu_soft_from_policy_verify_more.toml", "cpu_soft_from_policy_verify_6.toml",
