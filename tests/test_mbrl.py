@@ -22,6 +22,7 @@ from policy.mbrl import run_from_config
 from policy.mbrl_config import (
     BCConfig,
     DaggerConfig,
+    MBRLConfig,
     SimSection,
     TrainConfigError,
     config_to_dict,
@@ -490,24 +491,30 @@ def test_keep_best_keeps_the_best_policy_so_far_when_the_cloning_scores_lower(
         is None
 
 
-def test_keep_best_with_start_noise_seeds_compares_the_mean_over_every_start_set(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def _init_and_first_cloning(tmp_path: Path, cfg: MBRLConfig) -> None:
+    """Two different untrained policies: ``tmp_path/init`` and iteration 1's cloning of ``tmp_path/run``."""
     import torch
 
-    import policy.mbrl as mbrl
     from modules_hw.catalog import DEFAULT_CATALOG
     from policy.checkpoint import make_manifest, save_checkpoint
-    from policy.evaluate import DesignResult
     from policy.policy_net import build_policy
-    from policy.rundir import RunDir
 
-    cfg = load_config(_write(tmp_path / "tiny.toml", TINY + "start_noise_seeds = 2\n"))  # TINY ends in [eval]
-    assert cfg.eval.start_noise_seeds == 2
     for k, name in enumerate(("init", "run/iter1/policy")):
         torch.manual_seed(k)
         save_checkpoint(tmp_path / name, build_policy(DEFAULT_CATALOG, cfg.bc.gnn()),
                         make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(), dt=1 / 12, trained=True,
                                       note=name))
+
+
+def test_keep_best_with_start_noise_seeds_compares_the_mean_over_every_start_set(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import policy.mbrl as mbrl
+    from policy.evaluate import DesignResult
+    from policy.rundir import RunDir
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY + "start_noise_seeds = 2\n"))  # TINY ends in [eval]
+    assert cfg.eval.start_noise_seeds == 2
+    _init_and_first_cloning(tmp_path, cfg)
     # from rest the init policy is ahead (0.65 against 0.62); from perturbed starts the cloning is (0.6 / 0.5)
     scores = {("init", None): 0.65, ("init", 0): 0.5, ("init", 6): 0.5,
               ("run/iter1/policy", None): 0.62, ("run/iter1/policy", 0): 0.58, ("run/iter1/policy", 6): 0.62}
@@ -538,22 +545,13 @@ def test_keep_best_with_start_noise_seeds_compares_the_mean_over_every_start_set
 
 def test_keep_best_with_validation_goals_chooses_on_them_not_on_the_test_goals(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import torch
-
     import policy.mbrl as mbrl
-    from modules_hw.catalog import DEFAULT_CATALOG
-    from policy.checkpoint import make_manifest, save_checkpoint
     from policy.evaluate import DesignResult
-    from policy.policy_net import build_policy
     from policy.rundir import RunDir
 
     cfg = load_config(_write(tmp_path / "tiny.toml", TINY + "start_noise_seeds = 1\nvalidation_goals = 5\n"))
     assert cfg.eval.validation_goals == 5
-    for k, name in enumerate(("init", "run/iter1/policy")):
-        torch.manual_seed(k)
-        save_checkpoint(tmp_path / name, build_policy(DEFAULT_CATALOG, cfg.bc.gnn()),
-                        make_manifest("policy", "gnn", DEFAULT_CATALOG, cfg.bc.gnn(), dt=1 / 12, trained=True,
-                                      note=name))
+    _init_and_first_cloning(tmp_path, cfg)
     # on the test goals the init policy is ahead (0.7 against 0.6); on the validation goals the cloning is
     scores = {("init", None, 0): 0.7, ("init", None, 5): 0.5, ("init", 0, 5): 0.4,
               ("run/iter1/policy", None, 0): 0.6, ("run/iter1/policy", None, 5): 0.55,
