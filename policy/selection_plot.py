@@ -50,13 +50,14 @@ def ranking(rows: dict[str, dict[str, dict[str, float]]]) -> list[str]:
     return sorted(rows, key=lambda k: -rows[k]["validation"]["all"])
 
 
-def plot(rows: dict[str, dict[str, dict[str, float]]], out: Path, title: str = "") -> None:
+def plot(rows: dict[str, dict[str, dict[str, float]]], out: Path, title: str = "", chosen: str = "") -> None:
+    """The panels; ``chosen`` (default: the first of :func:`ranking`) drawn in red."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    chosen = ranking(rows)[0]
+    chosen = chosen or ranking(rows)[0]
     fig, axes = plt.subplots(1, len(PANELS), figsize=(4.3 * len(PANELS), 4.0))
     for ax, (key, name) in zip(axes, PANELS.items(), strict=True):
         for label, row in rows.items():
@@ -67,7 +68,7 @@ def plot(rows: dict[str, dict[str, dict[str, float]]], out: Path, title: str = "
         ax.set_ylabel("on the test goals")
         ax.set_title(name, fontsize=10)
         ax.grid(alpha=0.3)
-    fig.suptitle(title or f"candidates (red: the highest on the validation goals, {chosen})", fontsize=10)
+    fig.suptitle(title or f"candidates on the validation goals against the test goals (red: {chosen})", fontsize=10)
     save_figure(fig, out)
 
 
@@ -87,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("tests", nargs="+", metavar="LABEL=TEST.json", help="robotd eval --designs all --json outputs")
     p.add_argument("--validation", action="append", default=[], metavar="LABEL=VAL.json", required=True,
                    help="robotd eval --designs all --goals validation --json output of the same label (repeated)")
+    p.add_argument("--chosen", default="", metavar="LABEL",
+                   help="the candidate drawn in red (default: the highest on the validation goals), e.g. the one "
+                        "kept when a higher one is ahead by less than a margin")
     p.add_argument("--title", default="")
     args = p.parse_args(argv)
     try:
@@ -103,7 +107,9 @@ def main(argv: list[str] | None = None) -> int:
             rows[label] = pair_figures(json.loads(path.read_text()), json.loads(vals[label].read_text()), label)
         except (OSError, ValueError, KeyError) as exc:
             p.error(f"{label}: {exc}")
-    plot(rows, args.out, args.title)
+    if args.chosen and args.chosen not in rows:
+        p.error(f"--chosen {args.chosen!r} is not one of the candidates: {', '.join(rows)}")
+    plot(rows, args.out, args.title, args.chosen)
     print(table(rows), end="")
     print(f"wrote {args.out}")
     return 0

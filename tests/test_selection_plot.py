@@ -58,4 +58,7 @@ def test_wrong_goal_sets_and_unpaired_candidates_are_refused(tmp_path: Path,
     with pytest.raises(SystemExit):
         main([str(tmp_path / "x.png"), f"a={t}", f"b={t}", "--validation", f"a={v}"])
     assert "b has one only" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "x.png"), f"a={t}", "--validation", f"a={v}", "--chosen", "c"])
+    assert "--chosen 'c' is not one of the candidates: a" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()
