@@ -359,9 +359,9 @@ class Loop:
         ``policy_metric_<set>``, the paper's test from rest, and with ``eval.start_noise_seeds`` N > 0
         ``policy_noise_metric_<set>``, the mean of N evaluations from perturbed rest poses (seeds 0, 6, ...),
         and ``policy_select_<set>``, the mean over all 1 + N start sets (what :func:`selection_figure` takes).
-        With ``eval.validation_goals`` the start sets run the validation goals instead (the test goals from
-        rest alone): ``policy_val_metric_<set>`` from rest, ``policy_val_noise_metric_<set>`` and
-        ``policy_select_<set>`` as before."""
+        With ``eval.validation_goals`` N' the start sets run the validation goals instead (the test goals from
+        rest alone; start seeds 0, N', 2 N', ...): ``policy_val_metric_<set>`` from rest,
+        ``policy_val_noise_metric_<set>`` and ``policy_select_<set>`` as before."""
         names = design_set(self.cfg.eval.designs)
         results = _evaluate(policy, names, self.cfg, self.progress)
         eval_report.write_all(results, out)
@@ -370,7 +370,7 @@ class Loop:
         if goals:
             val = [eval_report.set_means(_evaluate(policy, names, self.cfg, self.progress, start_seed=start,
                                                   validation_goals=goals))
-                   for start in [None, *(6 * k for k in range(n))]]
+                   for start in [None, *(goals * k for k in range(n))]]  # seeds goals apart: no start twice
             for s, rest in val[0].items():
                 figures[f"policy_val_metric_{s}"] = rest
                 if n:

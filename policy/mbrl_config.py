@@ -384,7 +384,7 @@ class EvalConfig:
     validation_goals: int = 0
     """Not in the paper: N > 0 chooses (``bc.keep_best``, the exported iteration) on N validation goals
     (``robotd eval --goals validation --goal-count N``, seed 0), from rest and from the ``start_noise_seeds``
-    start sets, instead of on the test goals, so that the test figures a run reports are free of its own
+    start sets (start seeds 0, N, 2 N, ...), instead of on the test goals, so that the test figures a run reports are free of its own
     choices. The test goals from rest are still run and reported. 0: choose on the test goals. Fixed for a
     run's life."""
 

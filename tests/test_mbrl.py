@@ -549,13 +549,13 @@ def test_keep_best_with_validation_goals_chooses_on_them_not_on_the_test_goals(
     from policy.evaluate import DesignResult
     from policy.rundir import RunDir
 
-    cfg = load_config(_write(tmp_path / "tiny.toml", TINY + "start_noise_seeds = 1\nvalidation_goals = 5\n"))
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY + "start_noise_seeds = 2\nvalidation_goals = 5\n"))
     assert cfg.eval.validation_goals == 5
     _init_and_first_cloning(tmp_path, cfg)
     # on the test goals the init policy is ahead (0.7 against 0.6); on the validation goals the cloning is
-    scores = {("init", None, 0): 0.7, ("init", None, 5): 0.5, ("init", 0, 5): 0.4,
+    scores = {("init", None, 0): 0.7, ("init", None, 5): 0.5, ("init", 0, 5): 0.4, ("init", 5, 5): 0.4,
               ("run/iter1/policy", None, 0): 0.6, ("run/iter1/policy", None, 5): 0.55,
-              ("run/iter1/policy", 0, 5): 0.45}
+              ("run/iter1/policy", 0, 5): 0.45, ("run/iter1/policy", 5, 5): 0.5}
     seen = []
 
     def fake_evaluate(path: Path, names: list[str], *_: object, start_seed: int | None = None,
@@ -569,11 +569,12 @@ def test_keep_best_with_validation_goals_chooses_on_them_not_on_the_test_goals(
     loop = mbrl.Loop(replace(cfg, init_policy=str(tmp_path / "init"), bc=replace(cfg.bc, keep_best=True)), run,
                      progress=False)
     init = run.run_stage("eval_0", loop.evaluate_init)
-    # the test goals from rest (reported), then the validation goals from rest and from the one start draw
-    assert [(s, g) for _, s, g in seen] == [(None, 0), (None, 5), (0, 5)]
+    # the test goals from rest (reported), then the validation goals from rest and from two start draws
+    # five seeds apart, so that no start is drawn twice over the five goals
+    assert [(s, g) for _, s, g in seen] == [(None, 0), (None, 5), (0, 5), (5, 5)]
     assert init["policy_metric_all"] == pytest.approx(0.7) and init["policy_val_metric_all"] == pytest.approx(0.5)
     assert init["policy_val_noise_metric_all"] == pytest.approx(0.4)
-    assert init["policy_select_all"] == pytest.approx(0.45) and "policy_noise_metric_all" not in init
+    assert init["policy_select_all"] == pytest.approx((0.5 + 0.4 + 0.4) / 3) and "policy_noise_metric_all" not in init
     first = run.run_stage("eval_1", lambda: loop.evaluate(1))
     assert first["kept_best"] == 0  # lower on the test goals, yet it stays
     assert first["policy_metric_all"] == pytest.approx(0.6)
