@@ -122,8 +122,8 @@ def from_csv(text: str, source: str = "eval.csv") -> list[DesignResult]:
 
 def to_markdown(results: Sequence[DesignResult], max_rows: int = 200) -> str:
     """A summary table of the sets, then one row per design."""
-    means = set_means(results)
-    test_goals = goal_names(results) == TEST_GOAL_NAMES  # the paper's reference is on the test goals only
+    means, goals = set_means(results), goal_names(results)
+    test_goals = goals == TEST_GOAL_NAMES  # the paper's reference is on the test goals only
     lines = ["| set | designs | mean V | paper reference |", "| --- | ---: | ---: | --- |"]
     for name, rs in _split(results).items():
         if rs:
@@ -135,7 +135,6 @@ def to_markdown(results: Sequence[DesignResult], max_rows: int = 200) -> str:
         lines += ["", "| set | " + " | ".join(f"window {k + 1}" for k in range(n)) + " |",
                   "| --- | " + " | ".join("---:" for _ in range(n)) + " |"]
         lines += [f"| {name} | " + " | ".join(f"{v:.3f}" for v in vs) + " |" for name, vs in by_window.items()]
-    goals = goal_names(results)
     lines += ["", "| design | set | mean | " + " | ".join(goals) + " | flipped |",
               "| --- | --- | ---: | " + " | ".join("---:" for _ in goals) + " | ---: |"]
     train = set(training_designs())

@@ -28,7 +28,14 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from modules_hw.design import Design
-from policy.goals import DEFAULT_LIMITS, TEST_GOAL_NAMES, GoalLimits, goal_set, velocity_to_displacement
+from policy.goals import (
+    DEFAULT_LIMITS,
+    TEST_GOAL_NAMES,
+    VALIDATION_GOALS,
+    GoalLimits,
+    goal_set,
+    velocity_to_displacement,
+)
 
 if TYPE_CHECKING:
     from sim_backend.env import SimConfig
@@ -164,7 +171,7 @@ class EvalSettings:
     """The goal set (:data:`policy.goals.GOAL_SETS`): ``"test"``, the paper's six test goals, or
     ``"validation"``, held-out goals on the same scale for choosing among policies without
     touching the test figures."""
-    goal_count: int = 12
+    goal_count: int = VALIDATION_GOALS
     """With ``goals = "validation"``: how many."""
     goal_seed: int = 0
     """With ``goals = "validation"``: the seed they are drawn from."""

@@ -39,6 +39,7 @@ __all__ = [
     "validation_goal_velocities",
     "goal_set",
     "GOAL_SETS",
+    "VALIDATION_GOALS",
     "sample_goal_velocities",
 ]
 
@@ -103,8 +104,12 @@ def test_goal_velocities(limits: GoalLimits = DEFAULT_LIMITS, fraction: float = 
 test_goal_velocities.__test__ = False  # type: ignore[attr-defined]  # not a pytest test
 
 
+VALIDATION_GOALS = 12
+"""How many validation goals an evaluation runs unless told (``robotd eval --goal-count``)."""
+
+
 def validation_goal_velocities(
-    limits: GoalLimits = DEFAULT_LIMITS, n: int = 12, seed: int = 0, fraction: float = 0.75
+    limits: GoalLimits = DEFAULT_LIMITS, n: int = VALIDATION_GOALS, seed: int = 0, fraction: float = 0.75
 ) -> np.ndarray:
     """``n`` held-out goals ``[n, 3]``: uniform random points of the sphere on which the test goals are the
     poles (radius ``fraction`` in velocity normalised by the limits), drawn from ``seed``."""
@@ -121,7 +126,7 @@ GOAL_SETS: tuple[str, ...] = ("test", "validation")
 
 
 def goal_set(
-    name: str, limits: GoalLimits = DEFAULT_LIMITS, n: int = 12, seed: int = 0
+    name: str, limits: GoalLimits = DEFAULT_LIMITS, n: int = VALIDATION_GOALS, seed: int = 0
 ) -> tuple[tuple[str, ...], np.ndarray]:
     """(names, velocities ``[k, 3]``) of the goal set ``name`` (``n`` and ``seed``: validation goals only)."""
     if name == "test":

@@ -61,7 +61,7 @@ from policy import eval_report
 from policy.checkpoint import CheckpointError, load_checkpoint, make_manifest, read_manifest, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs, velocity_matching
 from policy.gnn import ModularGNN
-from policy.goals import DEFAULT_LIMITS, sample_goal_velocities
+from policy.goals import DEFAULT_LIMITS, VALIDATION_GOALS, sample_goal_velocities
 from policy.mbrl_config import (
     MBRLConfig,
     TrainConfigError,
@@ -466,7 +466,7 @@ def _evaluate(policy: Path, names: list[str], cfg: MBRLConfig, progress: bool,
     pose, or from perturbed ones drawn from ``start_seed``."""
     settings = EvalSettings(windows=cfg.eval.windows, start_noise=start_seed is not None, seed=start_seed or 0,
                             sim=cfg.sim.world(), goals="validation" if validation_goals else "test",
-                            goal_count=validation_goals or 12)
+                            goal_count=validation_goals or VALIDATION_GOALS)
     return evaluate_designs(names, CheckpointPolicy(policy), settings, default_workers(cfg.eval.workers), progress)
 
 

@@ -384,9 +384,9 @@ class EvalConfig:
     validation_goals: int = 0
     """Not in the paper: N > 0 chooses (``bc.keep_best``, the exported iteration) on N validation goals
     (``robotd eval --goals validation --goal-count N``, seed 0), from rest and from the ``start_noise_seeds``
-    start sets (start seeds 0, N, 2 N, ...), instead of on the test goals, so that the test figures a run reports are free of its own
-    choices. The test goals from rest are still run and reported. 0: choose on the test goals. Fixed for a
-    run's life."""
+    start sets (start seeds 0, N, 2 N, ...), instead of on the test goals, so that the test figures a run
+    reports are free of its own choices. The test goals from rest are still run and reported. 0: choose on
+    the test goals. Fixed for a run's life."""
 
     def __post_init__(self) -> None:
         if self.windows < 1 or self.workers < 0 or self.start_noise_seeds < 0 or self.validation_goals < 0:

@@ -56,11 +56,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "vmax) instead of the same settled one; --seed picks the draw")
     p.add_argument("--seed", type=int, default=None,
                    help="with --start-noise: seed of the first test goal's start draw (default 0)")
-    p.add_argument("--goals", choices=("test", "validation"), default="test",
+    from policy.goals import GOAL_SETS, VALIDATION_GOALS
+
+    p.add_argument("--goals", choices=GOAL_SETS, default="test",
                    help="the paper's six test goals (default), or held-out validation goals on the same scale "
                         "for choosing among policies")
     p.add_argument("--goal-count", type=int, default=None,
-                   help="with --goals validation: how many goals (default 12)")
+                   help=f"with --goals validation: how many goals (default {VALIDATION_GOALS})")
     p.add_argument("--goal-seed", type=int, default=None,
                    help="with --goals validation: the seed the goals are drawn from (default 0)")
     p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
@@ -117,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
     from policy import eval_report
     from policy.checkpoint import read_manifest
     from policy.evaluate import EvalSettings, default_workers, evaluate_designs
+    from policy.goals import VALIDATION_GOALS
     from policy.mbrl import CheckpointPolicy
     from robotd.errors import ConfigError
 
@@ -138,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
           f"{'' if args.contact_stiffness is not None else ' (the world the policy was trained in)'}",
           file=sys.stderr)
     settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0, sim=sim,
-                            goals=args.goals, goal_count=args.goal_count or 12, goal_seed=args.goal_seed or 0)
+                            goals=args.goals, goal_count=args.goal_count or VALIDATION_GOALS,
+                            goal_seed=args.goal_seed or 0)
     workers = default_workers(args.workers)
     results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average), settings, workers,
                                        not args.quiet)
