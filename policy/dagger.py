@@ -101,23 +101,28 @@ class DaggerData:
 
 
 def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, steps: int,
-                 sim: Any = None, starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 sim: Any = None, starts: np.ndarray | None = None,
+                 gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(states [N, T+1, S], actions [N, T, A], upright [N, T])`` of the student's runs from rest.
 
     Each action is computed from the state before the step it is applied in, as in evaluation.
     ``starts`` (``[N]`` ints): run b starts from the settled rest pose where ``starts[b]`` < 0 and from the
     perturbed one of that seed elsewhere (:func:`reset_start`); default: every run from the settled pose.
+    ``gains`` (``[N, A]``): run b's actuators drive joint j at ``gains[b, j]`` times the commanded velocity
+    (:attr:`sim_backend.env.ModularEnv.velocity_gains`); default: all ones, the nominal robot.
     """
     from sim_backend.env import ModularEnv
 
     goals = np.asarray(goal_velocities, float)
     n, a = len(goals), design.num_joints
     starts = _starts(starts, n)
+    gains = _gains(gains, n, a)
     with ModularEnv(design, config=sim) as env:
         states = np.zeros((n, steps + 1, env.state_dim))
         actions = np.zeros((n, steps, a))
         upright = np.zeros((n, steps), bool)
         for b, goal in enumerate(goals):
+            env.velocity_gains = gains[b]
             current = observed = reset_start(env, int(starts[b]))
             states[b, 0] = env.flat_state()
             alive = True
@@ -148,6 +153,16 @@ def _starts(starts: np.ndarray | None, n: int) -> np.ndarray:
     if starts.shape != (n,):
         raise ValueError(f"starts must hold one seed per run ({n}), got shape {starts.shape}")
     return starts
+
+
+def _gains(gains: np.ndarray | None, n: int, a: int) -> np.ndarray:
+    """``gains`` checked against ``n`` runs of ``a`` joints, or all ones (the nominal actuators)."""
+    if gains is None:
+        return np.ones((n, a))
+    gains = np.asarray(gains, float)
+    if gains.shape != (n, a):
+        raise ValueError(f"gains must hold one gain per run and joint ({n}, {a}), got shape {gains.shape}")
+    return gains
 
 
 def label_states(states: np.ndarray, actions: np.ndarray, upright: np.ndarray, goal_velocities: np.ndarray,
@@ -237,7 +252,8 @@ def search_plans(actions: np.ndarray, upright: np.ndarray, every: int, window: i
 def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans: np.ndarray,
                   goal_velocities: np.ndarray, sim: Any = None, dt: float = DEFAULT_LIMITS.dt,
                   starts: np.ndarray | None = None, states: np.ndarray | None = None,
-                  controller: Any = None, tail: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                  controller: Any = None, tail: int = 0,
+                  gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Check each label in the simulator: ``(labels, winner)``, each label kept where the teacher's
     plan does better than the student there and replaced by the student's own action elsewhere.
 
@@ -258,6 +274,9 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
     With ``controller`` (the student, as for :func:`student_runs`) and ``tail`` > 0, every branch goes on for
     ``tail`` steps more with the student in the loop, and the score is that of the whole branch: an action
     that wins its window by leaving the robot where the student cannot go on does not win.
+
+    ``gains`` (as given to :func:`student_runs`): both worlds run each run's actuators with its gains, so
+    the branches are judged on the robot the student drove.
     """
     if tail and controller is None:
         raise ValueError("a tail needs the controller that drives it")
@@ -271,6 +290,7 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
     k_max = candidates.shape[3]
     goals = np.asarray(goal_velocities, float)
     starts = _starts(starts, n)
+    gains = _gains(gains, n, actions.shape[2])
 
     def score(env: ModularEnv, start: np.ndarray, us: np.ndarray, goal: np.ndarray) -> float:
         seen = [env.module_states()] * 2  # the states before and after the last step
@@ -289,6 +309,7 @@ def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans
             todo = np.isfinite(labels[b]).all(-1)
             if not todo.any():
                 continue
+            run.velocity_gains = branch.velocity_gains = gains[b]
             reset_start(run, int(starts[b]))
             for t in range(steps):
                 if todo[t]:
@@ -446,6 +467,9 @@ class DaggerTask:
     start_noise_share: float = 0.0
     """This share of the student's runs starts from a perturbed rest pose (:func:`reset_start`), the rest from
     the settled one."""
+    gain_jitter: float = 0.0
+    """Each run's actuators get gains drawn uniformly from [1 - gain_jitter, 1 + gain_jitter], one per joint
+    (:meth:`gains`); 0: the nominal robot."""
 
     def starts(self) -> np.ndarray:
         """Each run's start for :func:`student_runs`: -1 (settled) or a seed of 1000 or more (perturbed)."""
@@ -453,24 +477,36 @@ class DaggerTask:
         noisy = rng.random(len(self.goals)) < self.start_noise_share
         return np.where(noisy, rng.integers(1000, 2**31, len(self.goals)), -1)
 
+    def gains(self, joints: int) -> np.ndarray:
+        """``[runs, joints]`` actuator gains for :func:`student_runs` (all ones without ``gain_jitter``).
+
+        Not the paper's. The training designs are all left/right symmetric, so a student cloned on them
+        never sees one side push harder than the other, as it does on most transfer designs; with unequal
+        actuators it drifts off its goal there, and the labels show how to hold it.
+        """
+        rng = np.random.default_rng([self.seed, 2])
+        return rng.uniform(1 - self.gain_jitter, 1 + self.gain_jitter, (len(self.goals), joints))
+
 
 def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, model: Path, policy: Path, out: Path,
                every: int, workers: int, steps: int | None = None, iterations: int | None = None,
                zero_seeds: bool = False, verify: bool = False, search: int = 0,
-               search_std: float = 0.15, start_noise_share: float = 0.0, search_tail: int = 0) -> list[DaggerTask]:
+               search_std: float = 0.15, start_noise_share: float = 0.0, search_tail: int = 0,
+               gain_jitter: float = 0.0) -> list[DaggerTask]:
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
     ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
     (:func:`verify_labels`, over the metric's 10-step window; always with ``search``, whose candidates the
     check chooses between), ``search``/``search_std`` (:func:`search_plans`: no model; the offsets' seeds are
     drawn from ``rng`` too) and ``start_noise_share``
-    (:attr:`DaggerTask.start_noise_share`), ``search_tail`` (:attr:`DaggerTask.search_tail`)."""
+    (:attr:`DaggerTask.start_noise_share`), ``search_tail`` (:attr:`DaggerTask.search_tail`), ``gain_jitter``
+    (:attr:`DaggerTask.gain_jitter`)."""
     t = cfg.trajopt
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
                        t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds,
                        verify or bool(search), search=search, search_std=search_std, search_tail=search_tail,
-                       seed=int(rng.integers(2**31)), start_noise_share=start_noise_share)
+                       seed=int(rng.integers(2**31)), start_noise_share=start_noise_share, gain_jitter=gain_jitter)
             for n in names]
 
 
@@ -515,9 +551,9 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     configure_torch(task.threads)
     design = Design.from_name(task.design)
     tic = time.perf_counter()
-    starts = task.starts()
+    starts, gains = task.starts(), task.gains(design.num_joints)
     student = CheckpointPolicy(task.policy)(design)
-    states, actions, upright = student_runs(design, student, task.goals, task.steps, task.sim, starts)
+    states, actions, upright = student_runs(design, student, task.goals, task.steps, task.sim, starts, gains)
     drive = time.perf_counter() - tic
     tic = time.perf_counter()
     plans: np.ndarray | None
@@ -542,7 +578,7 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     teacher_labels = int(np.isfinite(labels).all(-1).sum())
     if plans is not None:
         labels, winner = verify_labels(design, actions, labels, plans, task.goals, task.sim, starts=starts,
-                                       states=states, controller=student, tail=task.search_tail)
+                                       states=states, controller=student, tail=task.search_tail, gains=gains)
         teacher_labels = int((winner > 0).sum())
         if task.zero_seeds and not task.search:
             zero_wins = int((winner == 2).sum())  # the labels the zero-seeded plan gave
@@ -591,6 +627,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start-noise-share", type=float, default=0.0,
                     help="this share of the student's runs starts from a perturbed rest pose (as robotd eval "
                          "--start-noise; other seeds), the rest from the settled one (default 0)")
+    ap.add_argument("--gain-jitter", type=float, default=0.0, metavar="G",
+                    help="each run's actuators drive every joint at a gain drawn from [1 - G, 1 + G] times the "
+                         "commanded velocity, so one side may push harder than the other (default 0: nominal)")
     ap.add_argument("--designs", default=None, help="comma list (default: the run's training designs)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the goals")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the run's trajopt workers)")
@@ -600,6 +639,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--runs and --every must be at least 1 and --steps at least 2")
     if not 0.0 <= args.start_noise_share <= 1.0:
         ap.error(f"--start-noise-share must lie in [0, 1], got {args.start_noise_share}")
+    if not 0.0 <= args.gain_jitter < 1.0:
+        ap.error(f"--gain-jitter must lie in [0, 1), got {args.gain_jitter}")
     if args.search_tail < 0:
         ap.error(f"--search-tail must be 0 or more, got {args.search_tail}")
     if args.search < 0 or (args.search and args.search_std <= 0):
@@ -617,7 +658,7 @@ def main(argv: list[str] | None = None) -> int:
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
                        args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, args.verify,
                        search=args.search, search_std=args.search_std, start_noise_share=args.start_noise_share,
-                       search_tail=args.search_tail)
+                       search_tail=args.search_tail, gain_jitter=args.gain_jitter)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
@@ -631,7 +672,7 @@ def main(argv: list[str] | None = None) -> int:
                "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
                "zero_seeds": args.zero_seeds, "verify": tasks[0].verify, "search": args.search,
                "search_std": args.search_std, "start_noise_share": args.start_noise_share,
-               "search_tail": args.search_tail, "seed": args.seed, "seconds": time.perf_counter() - tic,
+               "search_tail": args.search_tail, "gain_jitter": args.gain_jitter, "seed": args.seed, "seconds": time.perf_counter() - tic,
                "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -236,6 +236,7 @@ class ModularEnv:
             raise
         self._steps = 0
         self._fresh = True
+        self._gains = np.ones(self.num_joints)
         self._read()
 
     # -- construction -------------------------------------------------------------
@@ -383,9 +384,28 @@ class ModularEnv:
         self._command(u * self._j.vmax)
         return self.advance()
 
+    @property
+    def velocity_gains(self) -> np.ndarray:
+        """Per-joint actuator gains: joint j is driven at ``gains[j]`` times the velocity it is commanded.
+
+        All ones (the default) is the nominal robot. Other gains model actuators that run fast or slow, e.g.
+        one side of a robot weaker than the other (``python -m policy.dagger --gain-jitter``). They belong
+        to the actuators, so they persist across resets until set again.
+        """
+        return self._gains.copy()
+
+    @velocity_gains.setter
+    def velocity_gains(self, gains: Sequence[float] | np.ndarray) -> None:
+        g = np.asarray(gains, dtype=float)
+        if g.shape != (self.num_joints,):
+            raise SimError(f"velocity_gains must have {self.num_joints} entries (one per joint), got shape {g.shape}")
+        if not (np.isfinite(g).all() and (g > 0).all()):
+            raise SimError(f"velocity_gains must be finite and positive, got {g.tolist()}")
+        self._gains = g.copy()
+
     def _command(self, velocity: np.ndarray) -> None:
         p.setJointMotorControlArray(
-            self.body_id, self._j.index, p.VELOCITY_CONTROL, targetVelocities=velocity.tolist(),
+            self.body_id, self._j.index, p.VELOCITY_CONTROL, targetVelocities=(velocity * self._gains).tolist(),
             forces=self._j.force.tolist(), physicsClientId=self._client,
         )
 

@@ -359,3 +359,31 @@ def test_a_tail_runs_the_student_on_in_every_branch_one_step_late() -> None:
     np.testing.assert_allclose(seen[0], states[0, 3], atol=1e-9)
     with pytest.raises(ValueError, match="a tail needs the controller"):
         verify_labels(CAR, actions, labels, plans, goals, tail=2)
+
+
+def test_runs_with_actuator_gains_drive_another_robot_and_are_checked_on_it() -> None:
+    from policy.dagger import DaggerTask, search_plans, verify_labels
+
+    goals = np.array([[0.2, 0.0, 0.0]] * 2)
+    gains = np.ones((2, CAR.num_joints))
+    gains[1, 1::2] = [0.5, 0.5, 1.5, 1.5]  # run 1: two drives slow, two fast
+    states, actions, upright = student_runs(CAR, _drive, goals, 6, gains=gains)
+    np.testing.assert_array_equal(actions[0], actions[1])  # the same commands ...
+    assert np.abs(states[1, -1, :6] - states[0, -1, :6]).max() > 1e-2  # ... drive the body elsewhere
+    labels, plans = search_plans(actions, upright, 2, 4, 2, 0.3, np.random.default_rng(0))
+    out, _ = verify_labels(CAR, actions, labels, plans, goals, states=states, gains=gains)
+    assert np.isfinite(out[:, 1::2]).all()
+    with pytest.raises(ValueError, match="run 1: replaying the student's actions left its recorded states"):
+        verify_labels(CAR, actions, labels, plans, goals, states=states)  # replayed on the nominal robot
+    with pytest.raises(ValueError, match="one gain per run and joint"):
+        student_runs(CAR, _drive, goals, 2, gains=np.ones((2, 3)))
+
+    def task(jitter: float, seed: int) -> DaggerTask:
+        return DaggerTask("wnwwnw", np.zeros((50, 3)), Path("m"), Path("p"), Path("o"), 40, 2, 1, 20, 0.0, None,
+                          1, seed=seed, gain_jitter=jitter)
+
+    np.testing.assert_array_equal(task(0.0, 3).gains(8), np.ones((50, 8)))
+    g = task(0.25, 3).gains(8)
+    assert g.shape == (50, 8) and g.min() >= 0.75 and g.max() <= 1.25 and g.std() > 0.1
+    np.testing.assert_array_equal(task(0.25, 3).gains(8), g)  # seeded
+    assert not np.array_equal(task(0.25, 4).gains(8), g)

@@ -373,3 +373,28 @@ def test_soft_contacts_keep_every_training_design_upright_at_stance_height() -> 
             assert not env.flipped, name
             assert base[2] == pytest.approx(STANCE_HEIGHT, abs=0.005), (name, base[2])
             assert abs(base[3]) < 0.05 and abs(base[4]) < 0.05, (name, base[3:5])
+
+
+def test_velocity_gains_scale_each_joint_and_persist_across_resets() -> None:
+    with ModularEnv(Design.from_name("wnwwnw")) as env:
+        np.testing.assert_array_equal(env.velocity_gains, np.ones(8))
+        u = np.array([0.0 if n.endswith(".steer") else 0.5 for n in env.joint_names])
+        env.reset(seed=0)
+        _run(env, u, 12)
+        nominal = env.joint_state()[1][1::2]
+        gains = np.array([1.0, 0.6, 1.0, 1.4, 1.0, 1.0, 1.0, 0.8])
+        env.velocity_gains = gains
+        env.reset(seed=0)  # the gains belong to the actuators: a reset keeps them
+        np.testing.assert_array_equal(env.velocity_gains, gains)
+        _run(env, u, 12)
+        scaled = env.joint_state()[1][1::2]
+        vmax = env.design.catalog["wheel"].joint("drive").vmax
+        assert np.all(nominal > 0.4 * vmax)
+        np.testing.assert_allclose(scaled / nominal, gains[1::2], rtol=0.1)
+        with pytest.raises(SimError, match="8 entries"):
+            env.velocity_gains = np.ones(3)
+        with pytest.raises(SimError, match="finite and positive"):
+            env.velocity_gains = np.array([1.0] * 7 + [0.0])
+        with pytest.raises(SimError, match="finite and positive"):
+            env.velocity_gains = np.array([1.0] * 7 + [np.nan])
+        np.testing.assert_array_equal(env.velocity_gains, gains)  # a refused setting changes nothing
