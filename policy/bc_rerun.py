@@ -118,14 +118,15 @@ def main(argv: list[str] | None = None) -> int:
         start, _ = load_checkpoint(args.init, kind="policy")
         net.load_state_dict(start.state_dict())  # refuses weights of other sizes
     result = train_bc(net, data, cfg.bc, seed=seed, progress=not args.quiet)
-    note = (f"behaviour cloning on {args.run} iteration {','.join(map(str, its))}, {result.steps} steps"
+    cloned = (f"the DAgger labels of {', '.join(map(str, dirs))} alone (no MPC runs)" if args.dagger_only
+              else f"{args.run} iteration {','.join(map(str, its))}")
+    note = (f"behaviour cloning on {cloned}, {result.steps} steps"
             + (", with mirror pairs" if cfg.bc.mirror else "")
             + (f", warm-started from {args.init}" if args.init else "")
             + (f", seed {seed}" if args.seed is not None else "")
             + (f", lr {bc.lr:g}" if args.lr is not None else "")
             + (f", with the DAgger labels of {', '.join(map(str, args.dagger))} x{args.dagger_repeat}"
-               if args.dagger else "")
-            + (", the DAgger labels alone (no MPC runs)" if args.dagger_only else ""))
+               if args.dagger and not args.dagger_only else ""))
     save_checkpoint(args.out, net, loop.policy_manifest(its[-1], note=note, cloned_iterations=list(its)))
     results = _evaluate(args.out, loop.names, cfg, not args.quiet)
     means = eval_report.set_means(results)

@@ -245,7 +245,9 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert bc_rerun(["--run", str(run), "--iteration", "2", "--steps", "3", "--dagger", str(tmp_path / "dagger"),
                      "--dagger-only", "--lr", "0.0004", "--out", str(tmp_path / "dag_only"), "--quiet"]) == 0
     only = json.loads((tmp_path / "dag_only" / "manifest.json").read_text())
-    assert "the DAgger labels alone" in only["note"] and ", lr 0.0004" in only["note"]
+    assert "behaviour cloning on the DAgger labels of " in only["note"] and ", lr 0.0004" in only["note"]
+    assert f"{tmp_path / 'dagger'} alone (no MPC runs)" in only["note"]  # no MPC iteration named: none was cloned
+    assert f"{run} iteration" not in only["note"]
     assert only["train_config"]["bc"]["lr"] == 0.0004
     with pytest.raises(SystemExit):
         dagger(["--run", str(run), "--model-iteration", "7", "--policy", str(run / "policy"), "--out",
