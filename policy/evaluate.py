@@ -166,7 +166,12 @@ class EvalSettings:
     angles uniform within +-pi/8, velocities within +-10% of vmax). Off (the paper's test): every
     run starts from the same settled rest pose, the simulation is deterministic and ``seed`` changes nothing."""
     seed: int = 0
-    """With ``start_noise``: seed of the first test goal's start draw (+1 per goal)."""
+    """With ``start_noise`` or ``gain_jitter``: seed of the first test goal's draw (+1 per goal)."""
+    gain_jitter: float = 0.0
+    """Run each goal on actuators whose every joint is driven at a gain drawn uniformly from
+    [1 - gain_jitter, 1 + gain_jitter] times its command (:meth:`gains`;
+    :attr:`sim_backend.env.ModularEnv.velocity_gains`): how well does a policy cope with actuators that
+    run fast or slow, one side against the other? 0 (the paper's test): the nominal robot."""
     goals: str = "test"
     """The goal set (:data:`policy.goals.GOAL_SETS`): ``"test"``, the paper's six test goals, or
     ``"validation"``, held-out goals on the same scale for choosing among policies without
@@ -183,6 +188,12 @@ class EvalSettings:
     def goal_set(self) -> tuple[tuple[str, ...], np.ndarray]:
         """(names, velocities ``[k, 3]``) of the goals each design runs."""
         return goal_set(self.goals, self.limits, self.goal_count, self.goal_seed)
+
+    def gains(self, goal: int, joints: int) -> np.ndarray:
+        """The actuator gains of goal ``goal``'s run on a design of ``joints`` joints (all ones without
+        ``gain_jitter``); seeded by ``seed`` + ``goal``, apart from the start draw."""
+        rng = np.random.default_rng([self.seed + goal, 3])
+        return rng.uniform(1 - self.gain_jitter, 1 + self.gain_jitter, joints)
 
     def world(self) -> SimConfig:
         """The simulator settings the runs use."""
@@ -201,6 +212,7 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
     names, goals = settings.goal_set()
     with ModularEnv(design, start_noise=settings.start_noise, config=settings.sim) as env:
         for k, goal in enumerate(goals):
+            env.velocity_gains = settings.gains(k, design.num_joints)
             states = env.reset(seed=settings.seed + k)
             observed = states
             base = [env.base_state()]

@@ -113,6 +113,24 @@ def test_start_noise_makes_the_seed_matter_and_without_it_runs_are_identical() -
     assert noisy[2] > 0.1 and noisy[5] > 0.1  # still turns the right way from a perturbed pose
 
 
+def test_gain_jitter_runs_each_goal_on_other_actuators_seeded() -> None:
+    d = Design.from_name("wnwwnw")
+    sign, mask = _yaw_per_drive(d), _drive_mask(d)
+
+    def turn(states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+        return sign * np.sign(goal[2]) * 0.5 * mask
+
+    run = lambda **kw: evaluate_design(d, turn, EvalSettings(windows=1, **kw)).per_goal  # noqa: E731
+    np.testing.assert_array_equal(EvalSettings().gains(3, 8), np.ones(8))
+    g = EvalSettings(gain_jitter=0.25).gains(0, 8)
+    assert g.min() >= 0.75 and g.max() <= 1.25 and not np.allclose(g, 1)
+    assert not np.array_equal(g, EvalSettings(gain_jitter=0.25).gains(1, 8))  # each goal its own actuators
+    nominal, jittered = run(), run(gain_jitter=0.25)
+    assert jittered == run(gain_jitter=0.25) and jittered != run(gain_jitter=0.25, seed=7)
+    assert jittered != nominal
+    assert jittered[2] > 0.1 and jittered[5] > 0.1  # still turns the right way on mismatched drives
+
+
 def test_workers_give_the_same_results_and_reports(tmp_path: Path) -> None:
     names = ["wnwwnw", "wnwwnl"]
     serial = evaluate_designs(names, ZeroFactory(), SETTINGS, workers=1, progress=False)
@@ -186,7 +204,10 @@ def test_eval_command_prints_json_and_writes_reports(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "manifest.json is missing" in bad.stderr
     seed = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--seed", "3"],
                           capture_output=True, text=True, timeout=60)
-    assert seed.returncode == 2 and "--seed changes nothing without --start-noise" in seed.stderr
+    assert seed.returncode == 2 and "--seed changes nothing without --start-noise or --gain-jitter" in seed.stderr
+    jitter = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--gain-jitter", "1"],
+                            capture_output=True, text=True, timeout=60)
+    assert jitter.returncode == 2 and "--gain-jitter must lie in [0, 1), got 1.0" in jitter.stderr
     soft = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--contact-stiffness",
                            "-5"], capture_output=True, text=True, timeout=60)
     assert soft.returncode == 2 and "--contact-stiffness: contact_stiffness -5.0: give a positive" in soft.stderr

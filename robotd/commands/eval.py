@@ -8,10 +8,13 @@
     robotd eval --policy robotd/assets/policy --designs train --no-mirror-average
     robotd eval --policy robotd/assets/policy --designs train --contact-stiffness 30000
     robotd eval --policy runs/a/policy --designs train --goals validation --goal-count 24 --json
+    robotd eval --policy robotd/assets/policy --designs all --gain-jitter 0.25 --seed 0
 
 Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
 the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each
-(``--start-noise``: from perturbed rest poses, drawn from ``--seed``);
+(``--start-noise``: from perturbed rest poses, drawn from ``--seed``;
+``--gain-jitter G``: on actuators each driven at a gain within 1 +- G of
+its command, drawn from ``--seed``, as a robot with mismatched motors);
 writes ``eval.csv``, ``eval.md`` and a box plot ``eval.png`` of the training
 vs transfer designs to ``--out``, prints the markdown table (or, with
 ``--json``, the per-design values and set means). ``--mirror-average`` /
@@ -54,8 +57,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start-noise", action="store_true",
                    help="start each run from a perturbed rest pose (joint angles +-pi/8, velocities +-10%% of "
                         "vmax) instead of the same settled one; --seed picks the draw")
+    p.add_argument("--gain-jitter", type=float, default=0.0, metavar="G",
+                   help="run each goal on actuators that drive every joint at a gain drawn from [1 - G, 1 + G] "
+                        "times its command (one side may push harder than the other); --seed picks the draw "
+                        "(default 0: the nominal robot)")
     p.add_argument("--seed", type=int, default=None,
-                   help="with --start-noise: seed of the first test goal's start draw (default 0)")
+                   help="with --start-noise or --gain-jitter: seed of the first test goal's draw (default 0)")
     from policy.goals import GOAL_SETS, VALIDATION_GOALS
 
     p.add_argument("--goals", choices=GOAL_SETS, default="test",
@@ -125,9 +132,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.windows < 1:
         raise ConfigError("--windows must be at least 1")
-    if args.seed is not None and not args.start_noise:
-        raise ConfigError("--seed changes nothing without --start-noise: every test run starts from the same "
-                          "settled rest pose and the simulation is deterministic")
+    if not 0.0 <= args.gain_jitter < 1.0:
+        raise ConfigError(f"--gain-jitter must lie in [0, 1), got {args.gain_jitter}")
+    if args.seed is not None and not args.start_noise and not args.gain_jitter:
+        raise ConfigError("--seed changes nothing without --start-noise or --gain-jitter: every test run starts "
+                          "from the same settled rest pose on the same robot and the simulation is deterministic")
     if args.goals == "test" and (args.goal_count is not None or args.goal_seed is not None):
         raise ConfigError("--goal-count and --goal-seed choose validation goals: give them with --goals validation")
     if args.goal_count is not None and args.goal_count < 1:
@@ -141,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
           f"{'' if args.contact_stiffness is not None else ' (the world the policy was trained in)'}",
           file=sys.stderr)
     settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0, sim=sim,
+                            gain_jitter=args.gain_jitter,
                             goals=args.goals, goal_count=args.goal_count or VALIDATION_GOALS,
                             goal_seed=args.goal_seed or 0)
     workers = default_workers(args.workers)
