@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -322,17 +323,27 @@ def test_search_labels_a_standing_student_with_actions_that_turn_it_the_goals_wa
         assert np.sign(out[b, won].mean()) == turn * np.sign(goals[b, 2])
 
 
-def test_runs_from_perturbed_starts_are_replayed_from_the_same_start_when_checked() -> None:
+def _search_and_check(actions: np.ndarray, upright: np.ndarray, goals: np.ndarray,
+                      **check: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Two search candidates at every second state, checked on the car (``check``: verify_labels' keywords),
+    which must label every one of them; the search's (labels, plans)."""
     from policy.dagger import search_plans, verify_labels
+
+    labels, plans = search_plans(actions, upright, 2, 4, 2, 0.3, np.random.default_rng(0))
+    out, _ = verify_labels(CAR, actions, labels, plans, goals, **check)
+    assert np.isfinite(out[:, 1::2]).all()
+    return labels, plans
+
+
+def test_runs_from_perturbed_starts_are_replayed_from_the_same_start_when_checked() -> None:
+    from policy.dagger import verify_labels
 
     goals = np.array([[0.2, 0.0, 0.0]] * 3)
     starts = np.array([-1, 1234, 1234])
     states, actions, upright = student_runs(CAR, _drive, goals, 6, starts=starts)
     np.testing.assert_array_equal(states[1], states[2])  # a seed gives one start
     assert np.abs(states[1, 0, 12:] - states[0, 0, 12:]).max() > 1e-3  # the joints start elsewhere
-    labels, plans = search_plans(actions, upright, 2, 4, 2, 0.3, np.random.default_rng(0))
-    out, _ = verify_labels(CAR, actions, labels, plans, goals, starts=starts, states=states)
-    assert np.isfinite(out[:, 1::2]).all()
+    labels, plans = _search_and_check(actions, upright, goals, starts=starts, states=states)
     with pytest.raises(ValueError, match="run 1: replaying the student's actions left its recorded states"):
         verify_labels(CAR, actions, labels, plans, goals, states=states)  # replayed from the settled pose
     with pytest.raises(ValueError, match="one seed per run"):
@@ -362,7 +373,7 @@ def test_a_tail_runs_the_student_on_in_every_branch_one_step_late() -> None:
 
 
 def test_runs_with_actuator_gains_drive_another_robot_and_are_checked_on_it() -> None:
-    from policy.dagger import DaggerTask, search_plans, verify_labels
+    from policy.dagger import DaggerTask, verify_labels
 
     goals = np.array([[0.2, 0.0, 0.0]] * 2)
     gains = np.ones((2, CAR.num_joints))
@@ -370,9 +381,7 @@ def test_runs_with_actuator_gains_drive_another_robot_and_are_checked_on_it() ->
     states, actions, upright = student_runs(CAR, _drive, goals, 6, gains=gains)
     np.testing.assert_array_equal(actions[0], actions[1])  # the same commands ...
     assert np.abs(states[1, -1, :6] - states[0, -1, :6]).max() > 1e-2  # ... drive the body elsewhere
-    labels, plans = search_plans(actions, upright, 2, 4, 2, 0.3, np.random.default_rng(0))
-    out, _ = verify_labels(CAR, actions, labels, plans, goals, states=states, gains=gains)
-    assert np.isfinite(out[:, 1::2]).all()
+    labels, plans = _search_and_check(actions, upright, goals, states=states, gains=gains)
     with pytest.raises(ValueError, match="run 1: replaying the student's actions left its recorded states"):
         verify_labels(CAR, actions, labels, plans, goals, states=states)  # replayed on the nominal robot
     with pytest.raises(ValueError, match="one gain per run and joint"):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -98,14 +99,19 @@ def test_per_window_results_show_when_in_a_run_a_controller_tracks() -> None:
     assert "window 1" not in eval_report.to_markdown(back)
 
 
-def test_start_noise_makes_the_seed_matter_and_without_it_runs_are_identical() -> None:
+def _turning_car() -> Callable[..., tuple[float, ...]]:
+    """Per-goal scores of the car turning the goal's way at half speed, one window, under EvalSettings(**kw)."""
     d = Design.from_name("wnwwnw")
     sign, mask = _yaw_per_drive(d), _drive_mask(d)
 
     def turn(states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
         return sign * np.sign(goal[2]) * 0.5 * mask
 
-    run = lambda **kw: evaluate_design(d, turn, EvalSettings(windows=1, **kw)).per_goal  # noqa: E731
+    return lambda **kw: evaluate_design(d, turn, EvalSettings(windows=1, **kw)).per_goal
+
+
+def test_start_noise_makes_the_seed_matter_and_without_it_runs_are_identical() -> None:
+    run = _turning_car()
     assert run(seed=0) == run(seed=7)  # the paper's test: one settled rest pose, deterministic
     noisy = run(start_noise=True, seed=0)
     assert noisy == run(start_noise=True, seed=0)
@@ -114,13 +120,7 @@ def test_start_noise_makes_the_seed_matter_and_without_it_runs_are_identical() -
 
 
 def test_gain_jitter_runs_each_goal_on_other_actuators_seeded() -> None:
-    d = Design.from_name("wnwwnw")
-    sign, mask = _yaw_per_drive(d), _drive_mask(d)
-
-    def turn(states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
-        return sign * np.sign(goal[2]) * 0.5 * mask
-
-    run = lambda **kw: evaluate_design(d, turn, EvalSettings(windows=1, **kw)).per_goal  # noqa: E731
+    run = _turning_car()
     np.testing.assert_array_equal(EvalSettings().gains(3, 8), np.ones(8))
     g = EvalSettings(gain_jitter=0.25).gains(0, 8)
     assert g.min() >= 0.75 and g.max() <= 1.25 and not np.allclose(g, 1)
