@@ -482,7 +482,8 @@ class DaggerTask:
 
         Not the paper's. The training designs are all left/right symmetric, so a student cloned on them
         never sees one side push harder than the other, as it does on most transfer designs; with unequal
-        actuators it drifts off its goal there, and the labels show how to hold it.
+        actuators it does, and the labels show how to hold the goal. Such labels lift robots whose motors
+        are not matched, not the transfer designs (docs/policy_report.md, "Unequal actuators in the labels").
         """
         rng = np.random.default_rng([self.seed, 2])
         return rng.uniform(1 - self.gain_jitter, 1 + self.gain_jitter, (len(self.goals), joints))
