@@ -553,7 +553,8 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     design = Design.from_name(task.design)
     tic = time.perf_counter()
     starts, gains = task.starts(), task.gains(design.num_joints)
-    student = CheckpointPolicy(task.policy)(design)
+    # the student alone (no heading hold): its states are labelled for the goal it is given
+    student = CheckpointPolicy(task.policy, heading_hold=0.0)(design)
     states, actions, upright = student_runs(design, student, task.goals, task.steps, task.sim, starts, gains)
     drive = time.perf_counter() - tic
     tic = time.perf_counter()

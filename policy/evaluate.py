@@ -114,7 +114,11 @@ def velocity_matching(
 
 
 class Controller(Protocol):
-    """What the runner drives a design with: per-module states + goal velocity -> actions."""
+    """What the runner drives a design with: per-module states + goal velocity -> actions.
+
+    A controller with state (a heading hold) also has a ``reset()`` method, which
+    :func:`evaluate_design` calls before each run.
+    """
 
     def __call__(self, module_states: Sequence[np.ndarray], goal_velocity: np.ndarray) -> np.ndarray:
         """Normalised velocity set points u in [-1, 1], one per joint (``Design.joint_names()`` order)."""
@@ -210,8 +214,11 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
     windows: list[np.ndarray] = []
     flips = 0
     names, goals = settings.goal_set()
+    reset = getattr(controller, "reset", None)
     with ModularEnv(design, start_noise=settings.start_noise, config=settings.sim) as env:
         for k, goal in enumerate(goals):
+            if reset is not None:
+                reset()
             env.velocity_gains = settings.gains(k, design.num_joints)
             states = env.reset(seed=settings.seed + k)
             observed = states
@@ -231,20 +238,39 @@ def evaluate_design(design: Design, controller: Controller, settings: EvalSettin
                         names)
 
 
-def runner_controller(runner: Any) -> Controller:
-    """A :class:`Controller` from a bound :class:`policy.runtime.PolicyRunner` (velocity set points only)."""
-    from policy.layouts import policy_inputs
+class RunnerController:
+    """A :class:`Controller` from a bound :class:`policy.runtime.PolicyRunner` (velocity set points only).
 
-    design: Design = runner.design
-    limits = runner.limits
-    joints = [design.catalog[m.type].num_joints for m in design.modules]
+    With the runner's heading hold (``heading_hold > 0``, :mod:`policy.heading`) the goal's yaw rate is
+    corrected by the body's yaw rate before the policy sees it; :meth:`reset` starts a run afresh.
+    """
 
-    def control(module_states: Sequence[np.ndarray], goal_velocity: np.ndarray) -> np.ndarray:
-        goal = velocity_to_displacement(goal_velocity, limits)
-        outs = runner.act(policy_inputs(design, module_states, goal))
-        return np.clip(np.concatenate([o[:j] for o, j in zip(outs, joints, strict=True)]), -1.0, 1.0)
+    def __init__(self, runner: Any) -> None:
+        self.runner = runner
+        self.design: Design = runner.design
+        self.limits = runner.limits
+        self.joints = [self.design.catalog[m.type].num_joints for m in self.design.modules]
+        self.root = next(i for i, m in enumerate(self.design.modules) if self.design.catalog[m.type].floating_base)
+        hold = getattr(runner, "new_heading_hold", None)
+        self.hold = hold() if hold is not None else None
 
-    return control
+    def reset(self) -> None:
+        if self.hold is not None:
+            self.hold.reset()
+
+    def __call__(self, module_states: Sequence[np.ndarray], goal_velocity: np.ndarray) -> np.ndarray:
+        from policy.layouts import policy_inputs
+
+        if self.hold is not None:  # the yaw rate is the same in the world and the yaw-aligned frame
+            goal_velocity = self.hold(goal_velocity, float(module_states[self.root][11]), self.limits.dt)
+        goal = velocity_to_displacement(goal_velocity, self.limits)
+        outs = self.runner.act(policy_inputs(self.design, module_states, goal))
+        return np.clip(np.concatenate([o[:j] for o, j in zip(outs, self.joints, strict=True)]), -1.0, 1.0)
+
+
+def runner_controller(runner: Any) -> RunnerController:
+    """A :class:`RunnerController` for a bound runner."""
+    return RunnerController(runner)
 
 
 def _evaluate_one(name: str, factory: ControllerFactory, settings: EvalSettings) -> DesignResult:

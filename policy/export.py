@@ -3,12 +3,18 @@
     python -m policy.export --policy runs/runs48G9/policy --out robotd/assets/policy --mirror-average \\
         --designs all --workers 1 --report runs/runs48G9/final_mirror
 
+    python -m policy.export --policy runs/search/round5h --out robotd/assets/policy --heading-hold 2
+
 Copies the weights, sets the manifest's ``inference`` settings (read by
 ``policy.runtime.PolicyRunner``: ``mirror_average`` averages each action with
-the mirror image of the action for the mirrored situation), evaluates the
-result on ``--designs`` with the velocity-matching metric and stores that
-evaluation in the manifest, with the ``robotd eval`` command that
-reproduces it. ``--report`` also writes eval.csv / eval.md / eval.png there.
+the mirror image of the action for the mirrored situation; ``heading_hold``
+is the gain of the heading hold the controllers put around the policy,
+``policy.heading``), evaluates the result on ``--designs`` with the
+velocity-matching metric and stores that evaluation in the manifest, with
+the ``robotd eval`` command that reproduces it. With a heading hold the
+policy alone is evaluated too (``evaluation_policy_alone``: its set means and
+command), the figure the paper's protocol gives. ``--report`` also writes
+eval.csv / eval.md / eval.png there.
 """
 
 from __future__ import annotations
@@ -23,22 +29,33 @@ from policy.checkpoint import load_checkpoint, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs
 from policy.mbrl import CheckpointPolicy
 from policy.mbrl_config import sim_of_manifest
+from policy.runtime import PolicyRunner
 from policy.torch_setup import configure_torch
 
 
 def export(src: Path, out: Path, mirror_average: bool, designs: str = "all", workers: int = 0,
-           report: Path | None = None, progress: bool = True) -> dict[str, float]:
+           report: Path | None = None, progress: bool = True, heading_hold: float = 0.0) -> dict[str, float]:
     """Write ``src`` to ``out`` with the inference settings and its evaluation; the set means."""
     net, manifest = load_checkpoint(src, kind="policy")
-    manifest["inference"] = {**manifest.get("inference", {}), "mirror_average": mirror_average}
+    manifest["inference"] = {**manifest.get("inference", {}), "mirror_average": mirror_average,
+                             "heading_hold": heading_hold}
+    PolicyRunner(net, manifest)  # refuses bad settings before any simulation
     settings = EvalSettings(sim=sim_of_manifest(manifest))  # the world the policy was trained in
-    results = evaluate_designs(design_set(designs), CheckpointPolicy(src, mirror_average), settings,
-                               default_workers(workers), progress)
+    names, workers = design_set(designs), default_workers(workers)
+    results = evaluate_designs(names, CheckpointPolicy(src, mirror_average, heading_hold), settings, workers,
+                               progress)
     manifest["evaluation"] = {
         **eval_report.to_json(results), "designs_spec": designs, "windows": settings.windows,
         "world": settings.world().describe(),
         "command": f"robotd eval --policy {out} --designs {designs}",
     }
+    manifest.pop("evaluation_policy_alone", None)
+    if heading_hold > 0:
+        alone = evaluate_designs(names, CheckpointPolicy(src, mirror_average, 0.0), settings, workers, progress)
+        manifest["evaluation_policy_alone"] = {
+            "means": eval_report.set_means(alone), "min_transfer": eval_report.to_json(alone).get("min_transfer"),
+            "command": f"robotd eval --policy {out} --designs {designs} --heading-hold 0",
+        }
     manifest["exported_from"] = str(src)
     save_checkpoint(out, net, manifest)
     if report is not None:
@@ -52,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write (replaced)")
     ap.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=False,
                     help="set inference.mirror_average (default: off)")
+    ap.add_argument("--heading-hold", type=float, default=0.0, metavar="K",
+                    help="set inference.heading_hold, the heading-hold gain [1/s] (default 0: off)")
     ap.add_argument("--designs", default="all", help="designs to evaluate (default all)")
     ap.add_argument("--workers", type=int, default=0, help="evaluation processes (default: all cores)")
     ap.add_argument("--report", type=Path, default=None, help="also write eval.csv/.md/.png here")
@@ -59,8 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     configure_torch(1)
     means = export(args.policy, args.out, args.mirror_average, args.designs, args.workers, args.report,
-                   not args.quiet)
-    print(json.dumps({"out": str(args.out), "mirror_average": args.mirror_average, **means}))
+                   not args.quiet, args.heading_hold)
+    print(json.dumps({"out": str(args.out), "mirror_average": args.mirror_average,
+                      "heading_hold": args.heading_hold, **means}))
     return 0
 
 

@@ -88,16 +88,19 @@ __all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "RESU
 class CheckpointPolicy:
     """A picklable controller factory: the policy checkpoint at ``path`` through PolicyRunner."""
 
-    def __init__(self, path: str | Path, mirror_average: bool | None = None) -> None:
+    def __init__(self, path: str | Path, mirror_average: bool | None = None, heading_hold: float | None = None) -> None:
         self.path = str(path)
         self.mirror_average = mirror_average
         """None: the checkpoint's own inference setting."""
+        self.heading_hold = heading_hold
+        """Heading-hold gain [1/s] (0: the policy alone); None: the checkpoint's own inference setting."""
 
     def __call__(self, design: Design) -> Any:
         from policy.evaluate import runner_controller
         from policy.runtime import PolicyRunner
 
-        return runner_controller(PolicyRunner.from_checkpoint(self.path, design, self.mirror_average))
+        return runner_controller(PolicyRunner.from_checkpoint(self.path, design, self.mirror_average,
+                                                              self.heading_hold))
 
 
 class Loop:
@@ -238,7 +241,7 @@ class Loop:
             return None
         if student is not None:
             design = Design.from_name(name)
-            drive = CheckpointPolicy(student)(design)
+            drive = CheckpointPolicy(student, heading_hold=0.0)(design)  # the student alone, as it was trained
             picked = student_starts(design, drive, goals[:n_re], t.replans * t.execute, rng, t.start_joint_noise,
                                     sim=self.cfg.sim.world())
         else:

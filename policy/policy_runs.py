@@ -91,7 +91,7 @@ def _collect_one(task: _Task) -> Path:
     design = Design.from_name(task.design)
     rng = np.random.default_rng([task.seed, 61803, *task.design.encode()])
     goals = sample_goal_velocities(rng, task.runs)
-    data = policy_runs(design, CheckpointPolicy(task.policy)(design), goals, task.steps, task.noise, rng, task.sim)
+    data = policy_runs(design, CheckpointPolicy(task.policy, heading_hold=0.0)(design), goals, task.steps, task.noise, rng, task.sim)
     return save_trajdata(data, task.out, source="policy", sim=task.sim)
 
 

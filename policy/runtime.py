@@ -16,6 +16,7 @@ The earlier paths (per-type torch, stacked NumPy) live in
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from pathlib import Path
@@ -31,6 +32,7 @@ from policy.checkpoint import CheckpointError, check_design, load_checkpoint
 from policy.gnn import GNNConfig, ModularGNN
 from policy.goals import GoalLimits
 from policy.graph import GraphBatch
+from policy.heading import HeadingHold
 
 __all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "CompiledPlan"]
 
@@ -307,13 +309,15 @@ class PolicyRunner:
     """
 
     def __init__(self, net: nn.Module, manifest: Mapping[str, Any], design: Design | None = None,
-                 mirror_average: bool | None = None) -> None:
+                 mirror_average: bool | None = None, heading_hold: float | None = None) -> None:
         if manifest.get("kind") != "policy":
             raise ValueError(f"PolicyRunner needs a policy checkpoint, not a {manifest.get('kind')!r} one")
         self.net = net.eval()
         self.manifest = dict(manifest)
-        if mirror_average is not None:
-            self.manifest["inference"] = {**self.manifest.get("inference", {}), "mirror_average": bool(mirror_average)}
+        overrides = {k: v for k, v in (("mirror_average", mirror_average), ("heading_hold", heading_hold))
+                     if v is not None}
+        if overrides:
+            self.manifest["inference"] = {**self.manifest.get("inference", {}), **overrides}
         inference = self.manifest.get("inference", {})
         if not isinstance(inference, Mapping) or not isinstance(inference.get("mirror_average", False), bool):
             raise CheckpointError(f"manifest 'inference' must be an object with a true/false 'mirror_average', "
@@ -321,6 +325,14 @@ class PolicyRunner:
         self.mirror_average = bool(inference.get("mirror_average", False))
         """Average each output with the mirrored output for the mirrored inputs (:meth:`act`); the
         manifest's ``inference.mirror_average`` unless given."""
+        hold = inference.get("heading_hold", 0.0)
+        if isinstance(hold, bool) or not isinstance(hold, (int, float)) or not math.isfinite(hold) or hold < 0:
+            raise CheckpointError(f"manifest 'inference.heading_hold' must be a gain >= 0 [1/s] (0: off), "
+                                  f"got {hold!r}")
+        self.heading_hold = float(hold)
+        """Gain [1/s] of the heading hold the controllers driving this policy put around it
+        (:meth:`new_heading_hold`, :mod:`policy.heading`); 0: off. The manifest's
+        ``inference.heading_hold`` unless given. :meth:`act` itself never changes the goal."""
         self.dt = float(manifest.get("dt", 1.0 / 12.0))
         self.goal_limits: dict[str, float] = dict(manifest.get("goal_limits", {}))
         self.design = design
@@ -331,13 +343,14 @@ class PolicyRunner:
 
     @classmethod
     def from_checkpoint(cls, source: str | Path | tuple[nn.Module, Mapping[str, Any]],
-                        design: Design | None = None, mirror_average: bool | None = None) -> PolicyRunner:
+                        design: Design | None = None, mirror_average: bool | None = None,
+                        heading_hold: float | None = None) -> PolicyRunner:
         """From a checkpoint directory or an already loaded ``(module, manifest)``."""
         if isinstance(source, tuple):
             net, manifest = source
         else:
             net, manifest = load_checkpoint(source, kind="policy")
-        return cls(net, manifest, design, mirror_average)
+        return cls(net, manifest, design, mirror_average, heading_hold)
 
     def for_design(self, design: Design) -> PolicyRunner:
         """A runner for another design with the same weights (and the same inference settings)."""
@@ -349,6 +362,12 @@ class PolicyRunner:
         g = self.goal_limits
         return GoalLimits(max_speed=float(g.get("max_speed", 0.314)), max_yaw_rate=float(g.get("max_yaw_rate", 1.1)),
                           dt=self.dt)
+
+    def new_heading_hold(self) -> HeadingHold | None:
+        """A fresh heading hold for one controller of this policy (None when :attr:`heading_hold` is 0)."""
+        if self.heading_hold == 0.0:
+            return None
+        return HeadingHold(self.heading_hold, self.limits.max_yaw_rate)
 
     def _bind(self, design: Design) -> None:
         check_design(self.manifest, design)

@@ -9,7 +9,9 @@ no fresh goal at all) since the robot became READY.
 
 One :meth:`Controller.tick`: read feedback -> policy inputs from the
 *previous* tick's feedback (the policy was trained with one step of
-latency) and the latest valid goal -> policy -> clamp to the joint limits,
+latency) and the latest valid goal (its yaw rate corrected by the heading
+hold, :mod:`policy.heading`, when the checkpoint or the settings ask for
+one; reset whenever the robot is not driven) -> policy -> clamp to the joint limits,
 reject non-finite -> write -> hand a :class:`TickRecord` to the telemetry
 sink (which must not block). A goal that is stale, absent or not enabled
 gives a zero command (zero velocity set points and torques). On any fault
@@ -34,6 +36,7 @@ from modules_hw.backend import Backend, BackendFault, Feedback, JointCommand, cl
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
 from policy import layouts
+from policy.heading import HeadingHold
 from robotd.messages import Goal, MessageError
 from robotd.observation import ObservationBuilder, goal_to_displacement
 from robotd.policy_source import DesignPolicy, PolicySource
@@ -59,12 +62,19 @@ class ControlSettings:
     """Fraction of each joint's vmax the commanded velocity is clamped to (0-1]."""
     torque_scale: float = 1.0
     """Fraction of each joint's effort the feed-forward torque is clamped to (0-1]."""
+    heading_hold: float | None = None
+    """Gain [1/s] of the heading hold around the policy (:mod:`policy.heading`: the goal's yaw rate
+    corrected by the integrated gyro error); 0: off; None: the checkpoint's ``inference.heading_hold``."""
 
     def __post_init__(self) -> None:
         if self.goal_timeout <= 0:
             raise ValueError("goal_timeout must be positive")
         if not (0 < self.velocity_scale <= 1 and 0 < self.torque_scale <= 1):
             raise ValueError("velocity_scale and torque_scale must lie in (0, 1]")
+        hold = self.heading_hold
+        if hold is not None and (isinstance(hold, bool) or not isinstance(hold, (int, float))
+                                 or not math.isfinite(hold) or hold < 0):
+            raise ValueError(f"heading_hold must be a gain >= 0 [1/s] (0: off), got {hold!r}")
 
 
 @dataclass(frozen=True)
@@ -141,6 +151,10 @@ class Controller:
         self._num_joints = 0
         self.warmup_s = 0.0
         """How long the policy's warm-up forward for the latest design took [s]."""
+        gain = settings.heading_hold if settings.heading_hold is not None else getattr(policy, "heading_hold", 0.0)
+        self.heading_hold = HeadingHold(float(gain), self._goal_limits.max_yaw_rate) if gain else None
+        """The heading hold around the policy (None: off); reset at every tick that is not driving
+        (no valid goal, not ACTIVE), so each drive starts from the heading the robot has then."""
 
     # -- events ---------------------------------------------------------------------
 
@@ -357,9 +371,14 @@ class Controller:
         assert self.design is not None and self._obs is not None and self._policy is not None
         previous, self._prev = self._prev if self._prev is not None else feedback, feedback
         if self.state != State.ACTIVE or goal is None:
+            if self.heading_hold is not None:
+                self.heading_hold.reset()  # driving again holds the heading the robot has then
             return JointCommand.zeros(self._num_joints), np.zeros(3)
         velocity = np.array([goal.vx, goal.vy, goal.wz])
-        inputs = self._obs.build(previous, goal_to_displacement(velocity, self._goal_limits))
+        asked = velocity
+        if self.heading_hold is not None:  # from the yaw rate the policy sees (the previous tick's IMU)
+            asked = self.heading_hold(velocity, self._obs.yaw_rate(previous), self._goal_limits.dt)
+        inputs = self._obs.build(previous, goal_to_displacement(asked, self._goal_limits))
         try:
             outputs = self._policy(inputs)
         except RobotdError as exc:

@@ -71,6 +71,14 @@ class ObservationBuilder:
         root = _root_input(feedback.imu.rpy, feedback.imu.gyro, goal_displacement) if self._has_root else None
         return [joints[index] if index is not None else root.copy() for index in self._index]  # type: ignore[union-attr]
 
+    def yaw_rate(self, feedback: Feedback) -> float:
+        """The body's yaw rate [rad/s] in the yaw-aligned frame (the z rate of its policy input)."""
+        rpy, gyro = feedback.imu.rpy, feedback.imu.gyro
+        roll, pitch = float(rpy[0]), float(rpy[1])
+        wx, wy, wz = float(gyro[0]), float(gyro[1]), float(gyro[2])
+        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        return -sp * wx + cp * (sr * wy + cr * wz)
+
     def is_finite(self, inputs: list[np.ndarray]) -> bool:
         return all(bool(np.all(np.isfinite(x))) for x in inputs)
 

@@ -95,6 +95,11 @@ class RunnerPolicySource:
         """The checkpoint's manifest."""
         return self._runner.manifest
 
+    @property
+    def heading_hold(self) -> float:
+        """The checkpoint's heading-hold gain [1/s] (``inference.heading_hold``; 0: off)."""
+        return self._runner.heading_hold
+
     def for_design(self, design: Design) -> DesignPolicy:
         return self._runner.for_design(design).act
 

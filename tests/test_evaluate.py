@@ -208,6 +208,9 @@ def test_eval_command_prints_json_and_writes_reports(tmp_path: Path) -> None:
     jitter = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--gain-jitter", "1"],
                             capture_output=True, text=True, timeout=60)
     assert jitter.returncode == 2 and "--gain-jitter must lie in [0, 1), got 1.0" in jitter.stderr
+    hold = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--heading-hold",
+                           "-1"], capture_output=True, text=True, timeout=60)
+    assert hold.returncode == 2 and "--heading-hold must be a gain >= 0 [1/s] (0: off), got -1.0" in hold.stderr
     soft = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--contact-stiffness",
                            "-5"], capture_output=True, text=True, timeout=60)
     assert soft.returncode == 2 and "--contact-stiffness: contact_stiffness -5.0: give a positive" in soft.stderr

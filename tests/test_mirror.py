@@ -166,7 +166,8 @@ def test_export_sets_the_inference_setting_and_stores_its_evaluation(tmp_path: P
     assert main(["--policy", str(src), "--out", str(tmp_path / "out"), "--mirror-average", "--designs", "wnwwnw",
                  "--workers", "1", "--quiet"]) == 0
     manifest = read_manifest(tmp_path / "out", kind="policy")
-    assert manifest["inference"] == {"mirror_average": True}
+    assert manifest["inference"] == {"mirror_average": True, "heading_hold": 0.0}
+    assert "evaluation_policy_alone" not in manifest, "without a heading hold the evaluation is the policy's alone"
     assert PolicyRunner.from_checkpoint(tmp_path / "out").mirror_average
     again = evaluate_designs(["wnwwnw"], CheckpointPolicy(tmp_path / "out"), EvalSettings(), 1, False)[0]
     assert manifest["evaluation"]["designs"]["wnwwnw"]["mean"] == pytest.approx(again.mean, abs=1e-9)

@@ -9,6 +9,7 @@
     robotd eval --policy robotd/assets/policy --designs train --contact-stiffness 30000
     robotd eval --policy runs/a/policy --designs train --goals validation --goal-count 24 --json
     robotd eval --policy robotd/assets/policy --designs all --gain-jitter 0.25 --seed 0
+    robotd eval --policy robotd/assets/policy --designs transfer --heading-hold 0
 
 Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
 the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each
@@ -18,9 +19,12 @@ its command, drawn from ``--seed``, as a robot with mismatched motors);
 writes ``eval.csv``, ``eval.md`` and a box plot ``eval.png`` of the training
 vs transfer designs to ``--out``, prints the markdown table (or, with
 ``--json``, the per-design values and set means). ``--mirror-average`` /
-``--no-mirror-average`` override the checkpoint's inference setting.
+``--no-mirror-average`` override the checkpoint's inference setting, as
+``--heading-hold K`` does its heading hold (``policy.heading``: the goal's
+yaw rate corrected by the integrated gyro error; the shipped policy runs
+with one, ``--heading-hold 0`` scores the policy alone, as the paper does).
 The runs simulate the world the policy was trained in (its manifest's
-``train_config.sim``: PyBullet's rigid contacts for the shipped policy);
+``train_config.sim``: soft contacts of 30000 N/m for the shipped policy);
 ``--contact-stiffness N`` evaluates with soft ground contacts of N N/m
 instead (0: rigid): how much does the policy depend on the contact model?
 The world used is printed to stderr.
@@ -36,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -75,6 +80,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                    help="average each action with the mirror image of the action for the mirrored situation "
                         "(policy.runtime.PolicyRunner.act); default: the checkpoint's inference.mirror_average")
+    p.add_argument("--heading-hold", type=float, default=None, metavar="K",
+                   help="heading-hold gain [1/s] around the policy (policy.heading: the goal's yaw rate corrected "
+                        "by the integrated gyro error); 0: the policy alone; default: the checkpoint's "
+                        "inference.heading_hold")
     p.add_argument("--contact-stiffness", type=float, default=None, metavar="N_PER_M",
                    help="evaluate with soft ground contacts of this stiffness (sim_backend SimConfig."
                         "contact_stiffness; 0: PyBullet's rigid ones) instead of the world the policy was "
@@ -137,6 +146,8 @@ def run(args: argparse.Namespace) -> int:
     if args.seed is not None and not args.start_noise and not args.gain_jitter:
         raise ConfigError("--seed changes nothing without --start-noise or --gain-jitter: every test run starts "
                           "from the same settled rest pose on the same robot and the simulation is deterministic")
+    if args.heading_hold is not None and not (math.isfinite(args.heading_hold) and args.heading_hold >= 0):
+        raise ConfigError(f"--heading-hold must be a gain >= 0 [1/s] (0: off), got {args.heading_hold}")
     if args.goals == "test" and (args.goal_count is not None or args.goal_seed is not None):
         raise ConfigError("--goal-count and --goal-seed choose validation goals: give them with --goals validation")
     if args.goal_count is not None and args.goal_count < 1:
@@ -154,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
                             goals=args.goals, goal_count=args.goal_count or VALIDATION_GOALS,
                             goal_seed=args.goal_seed or 0)
     workers = default_workers(args.workers)
-    results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average), settings, workers,
+    results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average, args.heading_hold), settings, workers,
                                        not args.quiet)
                for label, path in policies.items()}
     main = results["policy"]

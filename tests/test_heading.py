@@ -1,0 +1,174 @@
+"""Heading hold (policy.heading): the arithmetic, the checkpoint setting, the daemon's use, and PyBullet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from modules_hw.design import Design
+from policy.checkpoint import CheckpointError
+from policy.heading import HeadingHold
+from robotd.backends.fake import FakeBackend
+from robotd.control import Controller, ControlSettings, State
+from robotd.messages import Goal
+from tests.test_control import RecordingPolicy
+
+DT = 1.0 / 12.0
+
+
+@pytest.fixture
+def policy_ckpt(tmp_path: Path) -> tuple[Any, dict[str, Any]]:
+    """A tiny fresh policy checkpoint, loaded: (net, manifest)."""
+    from policy.checkpoint import fresh_policy_checkpoint, load_checkpoint
+    from policy.gnn import GNNConfig
+
+    path = fresh_policy_checkpoint(tmp_path / "p", config=GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32))
+    return load_checkpoint(path, kind="policy")
+
+
+def test_the_error_integrates_the_yaw_rate_the_goal_asks_for_minus_the_measured_one() -> None:
+    hold = HeadingHold(2.0, max_yaw_rate=1.1)
+    goal = np.array([0.2, 0.0, 0.1])
+    out = hold(goal, yaw_rate=0.4, dt=DT)  # turning left faster than asked
+    assert hold.error == pytest.approx((0.1 - 0.4) * DT)
+    np.testing.assert_allclose(out, [0.2, 0.0, 0.1 + 2.0 * (0.1 - 0.4) * DT])
+    assert out[2] < goal[2], "a body that turned too far left is asked to turn right"
+    np.testing.assert_array_equal(goal, [0.2, 0.0, 0.1])  # the caller's goal is left as it was
+    hold(goal, yaw_rate=-0.2, dt=DT)
+    assert hold.error == pytest.approx((0.1 - 0.4) * DT + (0.1 + 0.2) * DT)
+
+
+def test_the_error_and_the_command_are_bounded_and_reset_clears_the_error() -> None:
+    hold = HeadingHold(4.0, max_yaw_rate=1.1, max_error=0.5)
+    for _ in range(200):
+        out = hold(np.zeros(3), yaw_rate=1.0, dt=DT)
+    assert hold.error == pytest.approx(-0.5)
+    assert out[2] == pytest.approx(-1.1), "the corrected yaw rate stays within the policy's goal limit"
+    hold.reset()
+    assert hold.error == 0.0
+    out = hold(np.zeros(3), yaw_rate=float("nan"), dt=DT)
+    assert hold.error == 0.0 and out[2] == 0.0, "a non-finite reading does not enter the error"
+
+
+def test_gain_zero_passes_goals_through_and_bad_settings_are_refused() -> None:
+    hold = HeadingHold(0.0, max_yaw_rate=1.1)
+    np.testing.assert_array_equal(hold(np.array([0.1, 0.2, 0.3]), yaw_rate=1.0, dt=DT), [0.1, 0.2, 0.3])
+    for bad in ({"gain": -1.0}, {"gain": float("nan")}, {"max_error": float("inf")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            HeadingHold(**{"gain": 1.0, "max_yaw_rate": 1.1, **bad})
+
+
+def test_a_checkpoint_sets_the_gain_an_override_replaces_it_and_a_bad_one_is_refused(
+        policy_ckpt: tuple[Any, dict[str, Any]]) -> None:
+    from policy.runtime import PolicyRunner
+
+    net, manifest = policy_ckpt
+    assert PolicyRunner(net, manifest).heading_hold == 0.0 and PolicyRunner(net, manifest).new_heading_hold() is None
+    held = {**manifest, "inference": {"mirror_average": False, "heading_hold": 2}}
+    runner = PolicyRunner(net, held)
+    hold = runner.new_heading_hold()
+    assert runner.heading_hold == 2.0 and hold is not None and hold.gain == 2.0
+    assert hold.max_yaw_rate == runner.limits.max_yaw_rate
+    assert PolicyRunner(net, held, heading_hold=0.0).new_heading_hold() is None
+    assert runner.for_design(Design.from_name("wnwwnw")).heading_hold == 2.0, "a bound runner keeps the setting"
+    for bad in (-1.0, "2", True, float("nan")):
+        with pytest.raises(CheckpointError, match="heading_hold"):
+            PolicyRunner(net, {**manifest, "inference": {"heading_hold": bad}})
+
+
+def test_export_with_a_heading_hold_stores_both_evaluations(tmp_path: Path) -> None:
+    """policy.export --heading-hold K: the manifest's evaluation is the policy with the hold (as it will run),
+    and evaluation_policy_alone is the paper's figure, the policy alone."""
+    from policy.checkpoint import fresh_policy_checkpoint, read_manifest
+    from policy.evaluate import EvalSettings, evaluate_designs
+    from policy.export import main
+    from policy.gnn import GNNConfig
+    from policy.mbrl import CheckpointPolicy
+
+    src = fresh_policy_checkpoint(tmp_path / "p", config=GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32))
+    out = tmp_path / "out"
+    assert main(["--policy", str(src), "--out", str(out), "--heading-hold", "2", "--designs", "lnwwnl",
+                 "--workers", "1", "--quiet"]) == 0
+    manifest = read_manifest(out, kind="policy")
+    assert manifest["inference"] == {"mirror_average": False, "heading_hold": 2.0}
+    held = evaluate_designs(["lnwwnl"], CheckpointPolicy(out), EvalSettings(), 1, False)[0]
+    alone = evaluate_designs(["lnwwnl"], CheckpointPolicy(out, heading_hold=0.0), EvalSettings(), 1, False)[0]
+    assert manifest["evaluation"]["designs"]["lnwwnl"]["mean"] == pytest.approx(held.mean, abs=1e-9)
+    assert manifest["evaluation_policy_alone"]["means"]["train"] == pytest.approx(alone.mean, abs=1e-9)
+    assert held.mean != pytest.approx(alone.mean, abs=1e-6)
+    assert manifest["evaluation_policy_alone"]["command"].endswith("--heading-hold 0")
+
+
+def _root_goal_yaw(policy: RecordingPolicy) -> list[float]:
+    """The goal's dyaw the policy saw at each call (the body's input is the 8-long one)."""
+    return [float(next(x for x in inputs if x.shape == (8,))[7]) for inputs in policy.inputs]
+
+
+def _drive(settings: ControlSettings, ticks: int, source_gain: float | None = None) -> tuple[Controller, list[float]]:
+    backend, policy = FakeBackend(body_rate=0.3), RecordingPolicy()  # the body turns left while active
+    if source_gain is not None:
+        policy.heading_hold = source_gain  # type: ignore[attr-defined]
+    ctl = Controller(backend, policy, settings, clock=lambda: 0.0)
+    ctl.set_design(Design.from_name("lnwwnl"))
+    ctl.tick()
+    for _ in range(ticks):
+        ctl.set_goal(Goal(vx=0.1, enable=True))
+        ctl.tick()
+    assert ctl.state == State.ACTIVE
+    return ctl, _root_goal_yaw(policy)
+
+
+def test_the_daemon_turns_a_drifting_body_back_and_starts_afresh_after_a_pause() -> None:
+    _, alone = _drive(ControlSettings(heading_hold=0.0), 30, source_gain=2.0)
+    assert alone == [0.0] * len(alone), "gain 0 in the settings: the policy gets the goal as given"
+    _, from_source = _drive(ControlSettings(), 30, source_gain=2.0)
+    ctl, held = _drive(ControlSettings(heading_hold=2.0), 30)
+    assert held == from_source, "without a setting the checkpoint's gain is used"
+    assert all(b <= a for a, b in zip(held, held[1:], strict=False)) and held[-1] < -0.5, \
+        "the yaw the policy is asked for goes ever further right while the body keeps turning left"
+    assert ctl.heading_hold is not None and ctl.heading_hold.error == pytest.approx(-0.5)
+    ctl.set_goal(Goal(vx=0.1, enable=False))
+    ctl.tick()
+    assert ctl.heading_hold.error == 0.0, "a tick without a valid goal forgets the error"
+    ctl.set_goal(Goal(vx=0.1, enable=True))
+    ctl.tick()
+    assert ctl.state == State.ACTIVE and ctl.heading_hold.error == pytest.approx(-0.3 * DT), "driving again"
+
+
+def test_control_settings_refuse_a_bad_gain() -> None:
+    for bad in (-0.5, float("inf"), True):
+        with pytest.raises(ValueError, match="heading_hold"):
+            ControlSettings(heading_hold=bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_in_pybullet_the_hold_keeps_a_lopsided_design_straight() -> None:
+    """lwlwlw (legs and wheels alternating, never trained on) told to go forward: the shipped policy alone
+    spins it round; with the hold it keeps its heading and gets further forward."""
+    from policy.evaluate import runner_controller
+    from policy.goals import test_goal_velocities
+    from policy.runtime import PolicyRunner
+    from robotd.policy_source import SHIPPED_POLICY, RunnerPolicySource, training_world
+    from sim_backend.env import ModularEnv
+
+    design = Design.from_name("lwlwlw")
+    sim = training_world(RunnerPolicySource.load(SHIPPED_POLICY))
+    goal = test_goal_velocities()[0]
+    turned, forward = {}, {}
+    for gain in (0.0, 2.0):
+        control = runner_controller(PolicyRunner.from_checkpoint(SHIPPED_POLICY, design, heading_hold=gain))
+        with ModularEnv(design, config=sim) as env:
+            control.reset()
+            states = observed = env.reset(seed=0)
+            start = env.base_state()
+            for _ in range(40):
+                result = env.step(control(observed, goal))
+                observed, states = states, result.states  # one step of latency, as in the evaluation
+            end = env.base_state()
+        turned[gain] = abs(float(np.angle(np.exp(1j * (end[5] - start[5])))))
+        forward[gain] = float(end[0] - start[0])
+    assert turned[2.0] < 0.25 * turned[0.0], turned
+    assert forward[2.0] > forward[0.0] + 0.1, forward
