@@ -18,8 +18,14 @@ needed (the IMU's yaw rate, which the policy already reads), no position
 estimate. ``max_error`` bounds how much turning a blocked or lifted robot
 can build up; ``gain`` [1/s] is how fast an error is taken back.
 
-The hold is state: :meth:`HeadingHold.reset` clears it at every new run
-(``robotd eval``: each goal; the daemon: every tick it is not driving the robot).
+The hold is state, and it holds the heading for one command: a goal
+that differs from the one the error was counted for by more than
+``new_goal`` (a fraction of the goal limits, in any component) starts it
+afresh, as :meth:`HeadingHold.reset` does at every new run (``robotd
+eval``: each goal; the daemon: every tick it is not driving the robot).
+So a turn the robot could not make is not made up for after the goal
+has moved on, while a stick held steady (or trembling within
+``new_goal``) keeps the heading.
 A checkpoint asks for it with ``inference.heading_hold`` (the gain; 0 or
 absent: off), see :class:`policy.runtime.PolicyRunner`.
 """
@@ -31,10 +37,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["HeadingHold", "MAX_HEADING_ERROR"]
+__all__ = ["HeadingHold", "MAX_HEADING_ERROR", "NEW_GOAL"]
 
 MAX_HEADING_ERROR = 0.5
 """Default bound on the integrated heading error [rad]."""
+
+NEW_GOAL = 0.1
+"""Default change of goal, as a fraction of the goal limits, that starts the hold afresh."""
 
 
 @dataclass
@@ -45,20 +54,27 @@ class HeadingHold:
     """How fast a heading error is taken back [1/s]; 0 passes goals through unchanged."""
     max_yaw_rate: float
     """The corrected yaw rate is clipped to +-this [rad/s] (the policy's goal limit)."""
+    max_speed: float = 0.314
+    """The policy's speed limit [m/s]: scales the speed components for ``new_goal``."""
     max_error: float = MAX_HEADING_ERROR
     """Bound on the integrated heading error [rad]."""
+    new_goal: float = NEW_GOAL
+    """A goal that differs from the held one by more than this fraction of the limits (vx, vy by
+    ``max_speed``, wz by ``max_yaw_rate``) starts the hold afresh."""
     error: float = field(default=0.0, init=False)
     """Integrated heading error so far [rad]: positive when the body points right of where it should."""
+    held: np.ndarray | None = field(default=None, init=False)
+    """The goal velocity the error is counted for (None: none yet)."""
 
     def __post_init__(self) -> None:
-        for name in ("gain", "max_yaw_rate", "max_error"):
+        for name in ("gain", "max_yaw_rate", "max_speed", "max_error", "new_goal"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"heading hold {name} must be a finite number >= 0, got {value!r}")
 
     def reset(self) -> None:
-        """Forget the heading error (a new run, a new enable, a new design)."""
-        self.error = 0.0
+        """Forget the heading error and the held goal (a new run, a pause, a new design)."""
+        self.error, self.held = 0.0, None
 
     def __call__(self, velocity: np.ndarray, yaw_rate: float, dt: float) -> np.ndarray:
         """The goal velocity (vx, vy, wz) to give the policy this step, given the measured ``yaw_rate``.
@@ -70,9 +86,17 @@ class HeadingHold:
         velocity = np.asarray(velocity, dtype=float)
         if self.gain == 0.0:
             return velocity
+        if self.held is None or self._moved_on(velocity):
+            self.error, self.held = 0.0, velocity.copy()
         wz = float(velocity[2])
         if math.isfinite(yaw_rate):
             self.error = min(max(self.error + (wz - float(yaw_rate)) * dt, -self.max_error), self.max_error)
         out = velocity.copy()
         out[2] = min(max(wz + self.gain * self.error, -self.max_yaw_rate), self.max_yaw_rate)
         return out
+
+    def _moved_on(self, velocity: np.ndarray) -> bool:
+        assert self.held is not None
+        d = np.abs(velocity - self.held)
+        scale = (self.max_speed, self.max_speed, self.max_yaw_rate)
+        return any(float(di) > self.new_goal * sc for di, sc in zip(d, scale, strict=True))

@@ -367,7 +367,8 @@ class PolicyRunner:
         """A fresh heading hold for one controller of this policy (None when :attr:`heading_hold` is 0)."""
         if self.heading_hold == 0.0:
             return None
-        return HeadingHold(self.heading_hold, self.limits.max_yaw_rate)
+        limits = self.limits
+        return HeadingHold(self.heading_hold, limits.max_yaw_rate, limits.max_speed)
 
     def _bind(self, design: Design) -> None:
         check_design(self.manifest, design)

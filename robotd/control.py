@@ -152,7 +152,8 @@ class Controller:
         self.warmup_s = 0.0
         """How long the policy's warm-up forward for the latest design took [s]."""
         gain = settings.heading_hold if settings.heading_hold is not None else getattr(policy, "heading_hold", 0.0)
-        self.heading_hold = HeadingHold(float(gain), self._goal_limits.max_yaw_rate) if gain else None
+        lim = self._goal_limits
+        self.heading_hold = HeadingHold(float(gain), lim.max_yaw_rate, lim.max_speed) if gain else None
         """The heading hold around the policy (None: off); reset at every tick that is not driving
         (no valid goal, not ACTIVE), so each drive starts from the heading the robot has then."""
 

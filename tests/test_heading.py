@@ -53,6 +53,21 @@ def test_the_error_and_the_command_are_bounded_and_reset_clears_the_error() -> N
     assert hold.error == 0.0 and out[2] == 0.0, "a non-finite reading does not enter the error"
 
 
+def test_a_new_goal_starts_the_hold_afresh_and_a_trembling_one_does_not() -> None:
+    """A turn the robot could not make is not made up for once the goal has moved on."""
+    hold = HeadingHold(4.0, max_yaw_rate=1.1, max_speed=0.314, new_goal=0.1)
+    turn = np.array([0.0, 0.0, 0.8])
+    for _ in range(12):
+        hold(turn, yaw_rate=0.4, dt=DT)  # turning slower than asked
+    assert hold.error == pytest.approx(12 * 0.4 * DT)
+    hold(turn + [0.02, 0.0, 0.05], yaw_rate=0.4, dt=DT)  # within 10 % of the limits: the same command
+    assert hold.error == pytest.approx(12 * 0.4 * DT + (0.85 - 0.4) * DT)
+    out = hold(np.array([-0.2, 0.0, 0.0]), yaw_rate=0.4, dt=DT)  # the operator now asks to back up
+    assert hold.error == pytest.approx(-0.4 * DT), "counted afresh for the new goal"
+    assert out[2] == pytest.approx(4.0 * -0.4 * DT)
+    np.testing.assert_array_equal(hold.held, [-0.2, 0.0, 0.0])
+
+
 def test_gain_zero_passes_goals_through_and_bad_settings_are_refused() -> None:
     hold = HeadingHold(0.0, max_yaw_rate=1.1)
     np.testing.assert_array_equal(hold(np.array([0.1, 0.2, 0.3]), yaw_rate=1.0, dt=DT), [0.1, 0.2, 0.3])
