@@ -85,6 +85,7 @@ def summarise(
         "world": settings.sim.describe() if settings.sim is not None and settings.backend != "fake" else None,
         "goals": "gamepad" if settings.gamepad else "scripted",
         "policy": policy.description,
+        "heading_hold": hold.gain if (hold := daemon.controller.heading_hold) is not None else 0.0,
         "dt": dt,
         "ticks": log.ticks,
         "segments": segments,

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_control import RecordingPolicy
 
 from modules_hw.design import Design
 from policy.checkpoint import CheckpointError
@@ -14,7 +15,6 @@ from policy.heading import HeadingHold
 from robotd.backends.fake import FakeBackend
 from robotd.control import Controller, ControlSettings, State
 from robotd.messages import Goal
-from tests.test_control import RecordingPolicy
 
 DT = 1.0 / 12.0
 

@@ -73,9 +73,12 @@ def run(args: argparse.Namespace) -> int:
         timer = threading.Timer(args.max_seconds, stop.set)
         timer.daemon = True
         timer.start()
+    hold = config.daemon.control.heading_hold
+    hold = hold if hold is not None else float(getattr(policy, "heading_hold", 0.0))
     logging.getLogger("robotd").warning(
-        "robotd run: robot %r, backend %s, %s, listening on %s",
-        config.daemon.robot, config.backend.name, policy.description, ", ".join(config.daemon.zenoh.listen),
+        "robotd run: robot %r, backend %s, %s, heading hold %s, listening on %s",
+        config.daemon.robot, config.backend.name, policy.description, f"{hold:g} /s" if hold else "off",
+        ", ".join(config.daemon.zenoh.listen),
     )
     try:
         with Daemon(config.daemon, backend, policy, telemetry) as daemon:
