@@ -3,7 +3,8 @@
     python -m policy.export --policy runs/runs48G9/policy --out robotd/assets/policy --mirror-average \\
         --designs all --workers 1 --report runs/runs48G9/final_mirror
 
-    python -m policy.export --policy runs/search/round5h --out robotd/assets/policy --heading-hold 2
+    python -m policy.export --policy runs/search/round5h --out robotd/assets/policy --heading-hold 4 \
+        --heading-turn-cap 0.85
 
 Copies the weights, sets the manifest's ``inference`` settings (read by
 ``policy.runtime.PolicyRunner``: ``mirror_average`` averages each action with
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 from pathlib import Path
 
 from modules_hw.design import design_set
@@ -34,24 +36,31 @@ from policy.torch_setup import configure_torch
 
 
 def export(src: Path, out: Path, mirror_average: bool, designs: str = "all", workers: int = 0,
-           report: Path | None = None, progress: bool = True, heading_hold: float = 0.0) -> dict[str, float]:
+           report: Path | None = None, progress: bool = True, heading_hold: float = 0.0,
+           heading_turn_cap: float | None = None) -> dict[str, float]:
     """Write ``src`` to ``out`` with the inference settings and its evaluation; the set means."""
     net, manifest = load_checkpoint(src, kind="policy")
-    manifest["inference"] = {**manifest.get("inference", {}), "mirror_average": mirror_average,
-                             "heading_hold": heading_hold}
+    inference = {**manifest.get("inference", {}), "mirror_average": mirror_average, "heading_hold": heading_hold}
+    inference.pop("heading_turn_cap", None)
+    if heading_turn_cap is not None:
+        inference["heading_turn_cap"] = heading_turn_cap
+    manifest["inference"] = inference
     PolicyRunner(net, manifest)  # refuses bad settings before any simulation
     settings = EvalSettings(sim=sim_of_manifest(manifest))  # the world the policy was trained in
     names, workers = design_set(designs), default_workers(workers)
-    results = evaluate_designs(names, CheckpointPolicy(src, mirror_average, heading_hold), settings, workers,
-                               progress)
+    with tempfile.TemporaryDirectory(prefix="robotd-export-") as tmp:  # evaluated exactly as written
+        staged = Path(tmp) / "policy"
+        save_checkpoint(staged, net, manifest)
+        results = evaluate_designs(names, CheckpointPolicy(staged), settings, workers, progress)
+        alone = (evaluate_designs(names, CheckpointPolicy(staged, heading_hold=0.0), settings, workers, progress)
+                 if heading_hold > 0 else None)
     manifest["evaluation"] = {
         **eval_report.to_json(results), "designs_spec": designs, "windows": settings.windows,
         "world": settings.world().describe(),
         "command": f"robotd eval --policy {out} --designs {designs}",
     }
     manifest.pop("evaluation_policy_alone", None)
-    if heading_hold > 0:
-        alone = evaluate_designs(names, CheckpointPolicy(src, mirror_average, 0.0), settings, workers, progress)
+    if alone is not None:
         manifest["evaluation_policy_alone"] = {
             "means": eval_report.set_means(alone), "min_transfer": eval_report.to_json(alone).get("min_transfer"),
             "command": f"robotd eval --policy {out} --designs {designs} --heading-hold 0",
@@ -71,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="set inference.mirror_average (default: off)")
     ap.add_argument("--heading-hold", type=float, default=0.0, metavar="K",
                     help="set inference.heading_hold, the heading-hold gain [1/s] (default 0: off)")
+    ap.add_argument("--heading-turn-cap", type=float, default=None, metavar="RAD_S",
+                    help="set inference.heading_turn_cap: the heading hold never asks for a turn faster than "
+                         "max(|goal yaw rate|, this) (default: no cap below the goal limit)")
     ap.add_argument("--designs", default="all", help="designs to evaluate (default all)")
     ap.add_argument("--workers", type=int, default=0, help="evaluation processes (default: all cores)")
     ap.add_argument("--report", type=Path, default=None, help="also write eval.csv/.md/.png here")
@@ -78,9 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     configure_torch(1)
     means = export(args.policy, args.out, args.mirror_average, args.designs, args.workers, args.report,
-                   not args.quiet, args.heading_hold)
+                   not args.quiet, args.heading_hold, args.heading_turn_cap)
     print(json.dumps({"out": str(args.out), "mirror_average": args.mirror_average,
-                      "heading_hold": args.heading_hold, **means}))
+                      "heading_hold": args.heading_hold, "heading_turn_cap": args.heading_turn_cap, **means}))
     return 0
 
 

@@ -9,14 +9,17 @@ the outer loop a driver adds with the steering wheel: integrate the yaw
 rate the goal asks for and the yaw rate the gyro measures, and ask the
 policy for
 
-    wz' = clip(wz + gain * e, -max_yaw_rate, max_yaw_rate),
+    wz' = clip(wz + gain * e, -cap, cap),  cap = min(max_yaw_rate, max(|wz|, turn_cap))
     e   = clip(e + (wz - gyro_z) * dt, -max_error, max_error)
 
 so a body that has turned too far left is told to turn right until its
 heading is where the goal's yaw rate would have put it. Only the gyro is
 needed (the IMU's yaw rate, which the policy already reads), no position
 estimate. ``max_error`` bounds how much turning a blocked or lifted robot
-can build up; ``gain`` [1/s] is how fast an error is taken back.
+can build up; ``gain`` [1/s] is how fast an error is taken back;
+``turn_cap`` keeps the corrected command within the turning rates the
+policy handles (a legged design asked to turn at the 1.1 rad/s limit
+stalls), unless the goal itself asks for more.
 
 The hold is state, and it holds the heading for one command: a goal
 that differs from the one the error was counted for by more than
@@ -27,7 +30,8 @@ So a turn the robot could not make is not made up for after the goal
 has moved on, while a stick held steady (or trembling within
 ``new_goal``) keeps the heading.
 A checkpoint asks for it with ``inference.heading_hold`` (the gain; 0 or
-absent: off), see :class:`policy.runtime.PolicyRunner`.
+absent: off) and ``inference.heading_turn_cap`` (rad/s; absent: none), see
+:class:`policy.runtime.PolicyRunner`.
 """
 
 from __future__ import annotations
@@ -61,13 +65,18 @@ class HeadingHold:
     new_goal: float = NEW_GOAL
     """A goal that differs from the held one by more than this fraction of the limits (vx, vy by
     ``max_speed``, wz by ``max_yaw_rate``) starts the hold afresh."""
+    turn_cap: float | None = None
+    """The corrected yaw rate stays within +-max(|goal wz|, turn_cap) [rad/s] (None: within the goal limit
+    only): the hold may slow a turn or add one up to the cap, never ask for a faster turn than that unless
+    the goal itself does. The policy's legs stall when asked for turns much beyond what they learned."""
     error: float = field(default=0.0, init=False)
     """Integrated heading error so far [rad]: positive when the body points right of where it should."""
     held: np.ndarray | None = field(default=None, init=False)
     """The goal velocity the error is counted for (None: none yet)."""
 
     def __post_init__(self) -> None:
-        for name in ("gain", "max_yaw_rate", "max_speed", "max_error", "new_goal"):
+        names = ("gain", "max_yaw_rate", "max_speed", "max_error", "new_goal")
+        for name in (*names, "turn_cap") if self.turn_cap is not None else names:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"heading hold {name} must be a finite number >= 0, got {value!r}")
@@ -92,7 +101,8 @@ class HeadingHold:
         if math.isfinite(yaw_rate):
             self.error = min(max(self.error + (wz - float(yaw_rate)) * dt, -self.max_error), self.max_error)
         out = velocity.copy()
-        out[2] = min(max(wz + self.gain * self.error, -self.max_yaw_rate), self.max_yaw_rate)
+        cap = self.max_yaw_rate if self.turn_cap is None else min(self.max_yaw_rate, max(abs(wz), self.turn_cap))
+        out[2] = min(max(wz + self.gain * self.error, -cap), cap)
         return out
 
     def _moved_on(self, velocity: np.ndarray) -> bool:

@@ -330,6 +330,13 @@ class PolicyRunner:
             raise CheckpointError(f"manifest 'inference.heading_hold' must be a gain >= 0 [1/s] (0: off), "
                                   f"got {hold!r}")
         self.heading_hold = float(hold)
+        cap = inference.get("heading_turn_cap")
+        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not math.isfinite(cap)
+                                or cap < 0):
+            raise CheckpointError(f"manifest 'inference.heading_turn_cap' must be a yaw rate >= 0 [rad/s] "
+                                  f"(absent: none), got {cap!r}")
+        self.heading_turn_cap = None if cap is None else float(cap)
+        """The heading hold's turn cap [rad/s] (:attr:`policy.heading.HeadingHold.turn_cap`; None: none)."""
         """Gain [1/s] of the heading hold the controllers driving this policy put around it
         (:meth:`new_heading_hold`, :mod:`policy.heading`); 0: off. The manifest's
         ``inference.heading_hold`` unless given. :meth:`act` itself never changes the goal."""
@@ -368,7 +375,7 @@ class PolicyRunner:
         if self.heading_hold == 0.0:
             return None
         limits = self.limits
-        return HeadingHold(self.heading_hold, limits.max_yaw_rate, limits.max_speed)
+        return HeadingHold(self.heading_hold, limits.max_yaw_rate, limits.max_speed, turn_cap=self.heading_turn_cap)
 
     def _bind(self, design: Design) -> None:
         check_design(self.manifest, design)

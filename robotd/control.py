@@ -64,7 +64,8 @@ class ControlSettings:
     """Fraction of each joint's effort the feed-forward torque is clamped to (0-1]."""
     heading_hold: float | None = None
     """Gain [1/s] of the heading hold around the policy (:mod:`policy.heading`: the goal's yaw rate
-    corrected by the integrated gyro error); 0: off; None: the checkpoint's ``inference.heading_hold``."""
+    corrected by the integrated gyro error); 0: off; None: the checkpoint's ``inference.heading_hold``.
+    The hold's turn cap is always the checkpoint's (``inference.heading_turn_cap``)."""
 
     def __post_init__(self) -> None:
         if self.goal_timeout <= 0:
@@ -153,7 +154,9 @@ class Controller:
         """How long the policy's warm-up forward for the latest design took [s]."""
         gain = settings.heading_hold if settings.heading_hold is not None else getattr(policy, "heading_hold", 0.0)
         lim = self._goal_limits
-        self.heading_hold = HeadingHold(float(gain), lim.max_yaw_rate, lim.max_speed) if gain else None
+        cap = getattr(policy, "heading_turn_cap", None)
+        self.heading_hold = (HeadingHold(float(gain), lim.max_yaw_rate, lim.max_speed, turn_cap=cap) if gain
+                             else None)
         """The heading hold around the policy (None: off); reset at every tick that is not driving
         (no valid goal, not ACTIVE), so each drive starts from the heading the robot has then."""
 

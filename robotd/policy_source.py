@@ -100,6 +100,11 @@ class RunnerPolicySource:
         """The checkpoint's heading-hold gain [1/s] (``inference.heading_hold``; 0: off)."""
         return self._runner.heading_hold
 
+    @property
+    def heading_turn_cap(self) -> float | None:
+        """The checkpoint's heading-hold turn cap [rad/s] (``inference.heading_turn_cap``; None: none)."""
+        return self._runner.heading_turn_cap
+
     def for_design(self, design: Design) -> DesignPolicy:
         return self._runner.for_design(design).act
 

@@ -68,6 +68,25 @@ def test_a_new_goal_starts_the_hold_afresh_and_a_trembling_one_does_not() -> Non
     np.testing.assert_array_equal(hold.held, [-0.2, 0.0, 0.0])
 
 
+def test_the_turn_cap_never_asks_for_a_faster_turn_than_the_cap_or_the_goal() -> None:
+    capped = HeadingHold(4.0, max_yaw_rate=1.1, turn_cap=0.85)
+    for _ in range(40):
+        out = capped(np.array([0.0, 0.0, -0.825]), yaw_rate=-0.6, dt=DT)  # under-turning
+    assert out[2] == pytest.approx(-0.85), "more turn, up to the cap"
+    fast = HeadingHold(4.0, max_yaw_rate=1.1, turn_cap=0.85)
+    for _ in range(40):
+        out = fast(np.array([0.0, 0.0, 1.0]), yaw_rate=0.6, dt=DT)
+    assert out[2] == pytest.approx(1.0), "a goal beyond the cap is never made faster"
+    fast.reset()
+    assert fast(np.array([0.0, 0.0, 1.0]), yaw_rate=1.5, dt=DT)[2] < 1.0, "but it may be slowed"
+    free = HeadingHold(4.0, max_yaw_rate=1.1)
+    for _ in range(40):
+        out = free(np.array([0.0, 0.0, -0.825]), yaw_rate=-0.6, dt=DT)
+    assert out[2] == pytest.approx(-1.1), "without a cap, up to the goal limit"
+    with pytest.raises(ValueError, match="turn_cap"):
+        HeadingHold(4.0, max_yaw_rate=1.1, turn_cap=-0.1)
+
+
 def test_gain_zero_passes_goals_through_and_bad_settings_are_refused() -> None:
     hold = HeadingHold(0.0, max_yaw_rate=1.1)
     np.testing.assert_array_equal(hold(np.array([0.1, 0.2, 0.3]), yaw_rate=1.0, dt=DT), [0.1, 0.2, 0.3])
@@ -92,6 +111,11 @@ def test_a_checkpoint_sets_the_gain_an_override_replaces_it_and_a_bad_one_is_ref
     for bad in (-1.0, "2", True, float("nan")):
         with pytest.raises(CheckpointError, match="heading_hold"):
             PolicyRunner(net, {**manifest, "inference": {"heading_hold": bad}})
+    capped = PolicyRunner(net, {**manifest, "inference": {"heading_hold": 4.0, "heading_turn_cap": 0.85}})
+    assert capped.heading_turn_cap == 0.85 and capped.new_heading_hold().turn_cap == 0.85  # type: ignore[union-attr]
+    for bad in (-0.5, "0.8", float("inf")):
+        with pytest.raises(CheckpointError, match="heading_turn_cap"):
+            PolicyRunner(net, {**manifest, "inference": {"heading_hold": 4.0, "heading_turn_cap": bad}})
 
 
 def test_export_with_a_heading_hold_stores_both_evaluations(tmp_path: Path) -> None:
@@ -105,10 +129,10 @@ def test_export_with_a_heading_hold_stores_both_evaluations(tmp_path: Path) -> N
 
     src = fresh_policy_checkpoint(tmp_path / "p", config=GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32))
     out = tmp_path / "out"
-    assert main(["--policy", str(src), "--out", str(out), "--heading-hold", "2", "--designs", "lnwwnl",
-                 "--workers", "1", "--quiet"]) == 0
+    assert main(["--policy", str(src), "--out", str(out), "--heading-hold", "2", "--heading-turn-cap", "0.85",
+                 "--designs", "lnwwnl", "--workers", "1", "--quiet"]) == 0
     manifest = read_manifest(out, kind="policy")
-    assert manifest["inference"] == {"mirror_average": False, "heading_hold": 2.0}
+    assert manifest["inference"] == {"mirror_average": False, "heading_hold": 2.0, "heading_turn_cap": 0.85}
     held = evaluate_designs(["lnwwnl"], CheckpointPolicy(out), EvalSettings(), 1, False)[0]
     alone = evaluate_designs(["lnwwnl"], CheckpointPolicy(out, heading_hold=0.0), EvalSettings(), 1, False)[0]
     assert manifest["evaluation"]["designs"]["lnwwnl"]["mean"] == pytest.approx(held.mean, abs=1e-9)
@@ -151,6 +175,14 @@ def test_the_daemon_turns_a_drifting_body_back_and_starts_afresh_after_a_pause()
     ctl.set_goal(Goal(vx=0.1, enable=True))
     ctl.tick()
     assert ctl.state == State.ACTIVE and ctl.heading_hold.error == pytest.approx(-0.3 * DT), "driving again"
+
+
+def test_the_daemon_takes_the_turn_cap_from_the_checkpoint() -> None:
+    policy = RecordingPolicy()
+    policy.heading_hold, policy.heading_turn_cap = 4.0, 0.85  # type: ignore[attr-defined]
+    ctl = Controller(FakeBackend(), policy, ControlSettings(heading_hold=2.0), clock=lambda: 0.0)
+    assert ctl.heading_hold is not None and (ctl.heading_hold.gain, ctl.heading_hold.turn_cap) == (2.0, 0.85)
+    assert Controller(FakeBackend(), RecordingPolicy(), clock=lambda: 0.0).heading_hold is None, "no hold asked"
 
 
 def test_control_settings_refuse_a_bad_gain() -> None:
