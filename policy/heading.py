@@ -41,13 +41,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["HeadingHold", "MAX_HEADING_ERROR", "NEW_GOAL"]
+__all__ = ["HeadingHold", "MAX_HEADING_ERROR", "NEW_GOAL", "is_rate"]
 
 MAX_HEADING_ERROR = 0.5
 """Default bound on the integrated heading error [rad]."""
 
 NEW_GOAL = 0.1
 """Default change of goal, as a fraction of the goal limits, that starts the hold afresh."""
+
+
+def is_rate(value: object) -> bool:
+    """Whether ``value`` is a usable gain or rate setting: a finite real number >= 0 (not a bool)."""
+    return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and value >= 0)
 
 
 @dataclass
@@ -78,7 +84,7 @@ class HeadingHold:
         names = ("gain", "max_yaw_rate", "max_speed", "max_error", "new_goal")
         for name in (*names, "turn_cap") if self.turn_cap is not None else names:
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            if not is_rate(value):
                 raise ValueError(f"heading hold {name} must be a finite number >= 0, got {value!r}")
 
     def reset(self) -> None:

@@ -16,7 +16,6 @@ The earlier paths (per-type torch, stacked NumPy) live in
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from pathlib import Path
@@ -32,7 +31,7 @@ from policy.checkpoint import CheckpointError, check_design, load_checkpoint
 from policy.gnn import GNNConfig, ModularGNN
 from policy.goals import GoalLimits
 from policy.graph import GraphBatch
-from policy.heading import HeadingHold
+from policy.heading import HeadingHold, is_rate
 
 __all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "CompiledPlan"]
 
@@ -326,20 +325,19 @@ class PolicyRunner:
         """Average each output with the mirrored output for the mirrored inputs (:meth:`act`); the
         manifest's ``inference.mirror_average`` unless given."""
         hold = inference.get("heading_hold", 0.0)
-        if isinstance(hold, bool) or not isinstance(hold, (int, float)) or not math.isfinite(hold) or hold < 0:
+        if not is_rate(hold):
             raise CheckpointError(f"manifest 'inference.heading_hold' must be a gain >= 0 [1/s] (0: off), "
                                   f"got {hold!r}")
         self.heading_hold = float(hold)
+        """Gain [1/s] of the heading hold the controllers driving this policy put around it
+        (:meth:`new_heading_hold`, :mod:`policy.heading`); 0: off. The manifest's
+        ``inference.heading_hold`` unless given. :meth:`act` itself never changes the goal."""
         cap = inference.get("heading_turn_cap")
-        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not math.isfinite(cap)
-                                or cap < 0):
+        if cap is not None and not is_rate(cap):
             raise CheckpointError(f"manifest 'inference.heading_turn_cap' must be a yaw rate >= 0 [rad/s] "
                                   f"(absent: none), got {cap!r}")
         self.heading_turn_cap = None if cap is None else float(cap)
         """The heading hold's turn cap [rad/s] (:attr:`policy.heading.HeadingHold.turn_cap`; None: none)."""
-        """Gain [1/s] of the heading hold the controllers driving this policy put around it
-        (:meth:`new_heading_hold`, :mod:`policy.heading`); 0: off. The manifest's
-        ``inference.heading_hold`` unless given. :meth:`act` itself never changes the goal."""
         self.dt = float(manifest.get("dt", 1.0 / 12.0))
         self.goal_limits: dict[str, float] = dict(manifest.get("goal_limits", {}))
         self.design = design

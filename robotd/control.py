@@ -36,7 +36,7 @@ from modules_hw.backend import Backend, BackendFault, Feedback, JointCommand, cl
 from modules_hw.design import Design
 from modules_hw.errors import RobotdError
 from policy import layouts
-from policy.heading import HeadingHold
+from policy.heading import HeadingHold, is_rate
 from robotd.messages import Goal, MessageError
 from robotd.observation import ObservationBuilder, goal_to_displacement
 from robotd.policy_source import DesignPolicy, PolicySource
@@ -72,10 +72,12 @@ class ControlSettings:
             raise ValueError("goal_timeout must be positive")
         if not (0 < self.velocity_scale <= 1 and 0 < self.torque_scale <= 1):
             raise ValueError("velocity_scale and torque_scale must lie in (0, 1]")
-        hold = self.heading_hold
-        if hold is not None and (isinstance(hold, bool) or not isinstance(hold, (int, float))
-                                 or not math.isfinite(hold) or hold < 0):
-            raise ValueError(f"heading_hold must be a gain >= 0 [1/s] (0: off), got {hold!r}")
+        if self.heading_hold is not None and not is_rate(self.heading_hold):
+            raise ValueError(f"heading_hold must be a gain >= 0 [1/s] (0: off), got {self.heading_hold!r}")
+
+    def heading_hold_gain(self, policy: PolicySource) -> float:
+        """The heading-hold gain in force with ``policy``: this setting, else the checkpoint's (0: off)."""
+        return float(self.heading_hold if self.heading_hold is not None else getattr(policy, "heading_hold", 0.0))
 
 
 @dataclass(frozen=True)
@@ -152,11 +154,9 @@ class Controller:
         self._num_joints = 0
         self.warmup_s = 0.0
         """How long the policy's warm-up forward for the latest design took [s]."""
-        gain = settings.heading_hold if settings.heading_hold is not None else getattr(policy, "heading_hold", 0.0)
-        lim = self._goal_limits
+        gain, lim = settings.heading_hold_gain(policy), self._goal_limits
         cap = getattr(policy, "heading_turn_cap", None)
-        self.heading_hold = (HeadingHold(float(gain), lim.max_yaw_rate, lim.max_speed, turn_cap=cap) if gain
-                             else None)
+        self.heading_hold = HeadingHold(gain, lim.max_yaw_rate, lim.max_speed, turn_cap=cap) if gain else None
         """The heading hold around the policy (None: off); reset at every tick that is not driving
         (no valid goal, not ACTIVE), so each drive starts from the heading the robot has then."""
 

@@ -73,23 +73,23 @@ class ObservationBuilder:
 
     def yaw_rate(self, feedback: Feedback) -> float:
         """The body's yaw rate [rad/s] in the yaw-aligned frame (the z rate of its policy input)."""
-        rpy, gyro = feedback.imu.rpy, feedback.imu.gyro
-        roll, pitch = float(rpy[0]), float(rpy[1])
-        wx, wy, wz = float(gyro[0]), float(gyro[1]), float(gyro[2])
-        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
-        return -sp * wx + cp * (sr * wy + cr * wz)
+        return _yaw_frame_rates(feedback.imu.rpy, feedback.imu.gyro)[2]
 
     def is_finite(self, inputs: list[np.ndarray]) -> bool:
         return all(bool(np.all(np.isfinite(x))) for x in inputs)
 
 
-def _root_input(rpy: np.ndarray, gyro: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """:func:`policy.layouts.root_policy_input` of one reading, with the rates through
-    :func:`policy.layouts.gyro_to_yaw_frame`, in scalar arithmetic: a dozen NumPy calls on
-    3-vectors cost more than the numbers (equal to float64 rounding, tests)."""
+def _yaw_frame_rates(rpy: np.ndarray, gyro: np.ndarray) -> tuple[float, float, float]:
+    """:func:`policy.layouts.gyro_to_yaw_frame` of one reading in scalar arithmetic: a dozen NumPy
+    calls on 3-vectors cost more than the numbers (equal to float64 rounding, tests)."""
     roll, pitch = float(rpy[0]), float(rpy[1])
     wx, wy, wz = float(gyro[0]), float(gyro[1]), float(gyro[2])
     cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
     y1 = cr * wy - sr * wz  # R_x(roll) w
     z1 = sr * wy + cr * wz
-    return np.array([roll, pitch, cp * wx + sp * z1, y1, -sp * wx + cp * z1, *goal])  # R_y(pitch) (.)
+    return cp * wx + sp * z1, y1, -sp * wx + cp * z1  # R_y(pitch) (.)
+
+
+def _root_input(rpy: np.ndarray, gyro: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """:func:`policy.layouts.root_policy_input` of one reading (rates through :func:`_yaw_frame_rates`)."""
+    return np.array([float(rpy[0]), float(rpy[1]), *_yaw_frame_rates(rpy, gyro), *goal])

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -136,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     from policy.checkpoint import read_manifest
     from policy.evaluate import EvalSettings, default_workers, evaluate_designs
     from policy.goals import VALIDATION_GOALS
+    from policy.heading import is_rate
     from policy.mbrl import CheckpointPolicy
     from robotd.errors import ConfigError
 
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     if args.seed is not None and not args.start_noise and not args.gain_jitter:
         raise ConfigError("--seed changes nothing without --start-noise or --gain-jitter: every test run starts "
                           "from the same settled rest pose on the same robot and the simulation is deterministic")
-    if args.heading_hold is not None and not (math.isfinite(args.heading_hold) and args.heading_hold >= 0):
+    if args.heading_hold is not None and not is_rate(args.heading_hold):
         raise ConfigError(f"--heading-hold must be a gain >= 0 [1/s] (0: off), got {args.heading_hold}")
     if args.goals == "test" and (args.goal_count is not None or args.goal_seed is not None):
         raise ConfigError("--goal-count and --goal-seed choose validation goals: give them with --goals validation")

@@ -73,8 +73,7 @@ def run(args: argparse.Namespace) -> int:
         timer = threading.Timer(args.max_seconds, stop.set)
         timer.daemon = True
         timer.start()
-    hold = config.daemon.control.heading_hold
-    hold = hold if hold is not None else float(getattr(policy, "heading_hold", 0.0))
+    hold = config.daemon.control.heading_hold_gain(policy)
     logging.getLogger("robotd").warning(
         "robotd run: robot %r, backend %s, %s, heading hold %s, listening on %s",
         config.daemon.robot, config.backend.name, policy.description, f"{hold:g} /s" if hold else "off",
