@@ -39,6 +39,12 @@ student's own next 10 actions, one offset per joint held over the window (:func:
 check above picks the label. It is a local search in the simulator around the student, for a student whose
 teacher on a learned model no longer plans better than it acts.
 
+With ``--hold-teacher K`` (not the paper's) the teacher is the student inside a heading hold of gain K
+(:mod:`policy.heading`; ``--hold-turn-cap``): that closed loop drives the runs, and every upright state from
+step 1 on is labelled with the action it applied. Cloning those pairs distils the hold's correction, a
+design- and goal-dependent bias on the yaw rate, into the policy alone, which has no memory to integrate
+a heading error itself (docs/policy_report.md, "The hold distilled into the policy").
+
 Writes ``OUT/NAME.npz`` per design (format ``robotd-dagger`` 1: not MPC
 data, so the model refit never reads it) and ``OUT/summary.json``;
 ``python -m policy.bc_rerun ... --dagger OUT`` clones on them beside the MPC runs.
@@ -62,6 +68,7 @@ import torch
 
 from modules_hw.design import Design
 from policy.goals import DEFAULT_LIMITS, GoalLimits, sample_goal_velocities, velocity_to_displacement
+from policy.heading import HeadingHold, is_rate
 from policy.mbrl_config import BCConfig
 from policy.rundir import atomic_path
 
@@ -105,7 +112,8 @@ def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, s
                  gains: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(states [N, T+1, S], actions [N, T, A], upright [N, T])`` of the student's runs from rest.
 
-    Each action is computed from the state before the step it is applied in, as in evaluation.
+    Each action is computed from the state before the step it is applied in, as in evaluation. A controller
+    with a ``reset()`` (:class:`policy.evaluate.RunnerController`: its heading hold) is reset before each run.
     ``starts`` (``[N]`` ints): run b starts from the settled rest pose where ``starts[b]`` < 0 and from the
     perturbed one of that seed elsewhere (:func:`reset_start`); default: every run from the settled pose.
     ``gains`` (``[N, A]``): run b's actuators drive joint j at ``gains[b, j]`` times the commanded velocity
@@ -123,6 +131,8 @@ def student_runs(design: Design, controller: Any, goal_velocities: np.ndarray, s
         upright = np.zeros((n, steps), bool)
         for b, goal in enumerate(goals):
             env.velocity_gains = gains[b]
+            if callable(getattr(controller, "reset", None)):
+                controller.reset()
             current = observed = reset_start(env, int(starts[b]))
             states[b, 0] = env.flat_state()
             alive = True
@@ -247,6 +257,16 @@ def search_plans(actions: np.ndarray, upright: np.ndarray, every: int, window: i
         plans[rows, t, :, :k] = np.clip(actions[rows, None, t:t + k] + offsets, -1, 1)
         labels[rows, t] = actions[rows, t]
     return labels, plans
+
+
+def applied_labels(actions: np.ndarray, upright: np.ndarray) -> np.ndarray:
+    """The labels of a teacher that drove the runs itself (``--hold-teacher``): the applied action at every
+    state from step 1 on whose step before ended upright (as :func:`search_plans` picks them), NaN elsewhere."""
+    labels = np.full(actions.shape, np.nan)
+    alive = np.zeros(upright.shape, bool)
+    alive[:, 1:] = upright[:, :-1]
+    labels[alive] = actions[alive]
+    return labels
 
 
 def verify_labels(design: Design, actions: np.ndarray, labels: np.ndarray, plans: np.ndarray,
@@ -467,6 +487,11 @@ class DaggerTask:
     start_noise_share: float = 0.0
     """This share of the student's runs starts from a perturbed rest pose (:func:`reset_start`), the rest from
     the settled one."""
+    hold_teacher: float = 0.0
+    """With a gain > 0 (no model, no search): the student inside a heading hold of this gain [1/s] drives,
+    and its applied actions are the labels (:func:`applied_labels`)."""
+    hold_turn_cap: float | None = None
+    """The hold teacher's turn cap [rad/s] (:attr:`policy.heading.HeadingHold.turn_cap`; None: none)."""
     gain_jitter: float = 0.0
     """Each run's actuators get gains drawn uniformly from [1 - gain_jitter, 1 + gain_jitter], one per joint
     (:meth:`gains`); 0: the nominal robot."""
@@ -493,7 +518,8 @@ def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, 
                every: int, workers: int, steps: int | None = None, iterations: int | None = None,
                zero_seeds: bool = False, verify: bool = False, search: int = 0,
                search_std: float = 0.15, start_noise_share: float = 0.0, search_tail: int = 0,
-               gain_jitter: float = 0.0) -> list[DaggerTask]:
+               gain_jitter: float = 0.0, hold_teacher: float = 0.0,
+               hold_turn_cap: float | None = None) -> list[DaggerTask]:
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
     ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
@@ -501,13 +527,14 @@ def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, 
     check chooses between), ``search``/``search_std`` (:func:`search_plans`: no model; the offsets' seeds are
     drawn from ``rng`` too) and ``start_noise_share``
     (:attr:`DaggerTask.start_noise_share`), ``search_tail`` (:attr:`DaggerTask.search_tail`), ``gain_jitter``
-    (:attr:`DaggerTask.gain_jitter`)."""
+    (:attr:`DaggerTask.gain_jitter`), ``hold_teacher``/``hold_turn_cap`` (:attr:`DaggerTask.hold_teacher`)."""
     t = cfg.trajopt
     return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
                        t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds,
                        verify or bool(search), search=search, search_std=search_std, search_tail=search_tail,
-                       seed=int(rng.integers(2**31)), start_noise_share=start_noise_share, gain_jitter=gain_jitter)
+                       seed=int(rng.integers(2**31)), start_noise_share=start_noise_share, gain_jitter=gain_jitter,
+                       hold_teacher=hold_teacher, hold_turn_cap=hold_turn_cap)
             for n in names]
 
 
@@ -555,11 +582,17 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     starts, gains = task.starts(), task.gains(design.num_joints)
     # the student alone (no heading hold): its states are labelled for the goal it is given
     student = CheckpointPolicy(task.policy, heading_hold=0.0)(design)
+    if task.hold_teacher:  # the teacher drives: the student inside a heading hold
+        limits = student.limits
+        student.hold = HeadingHold(task.hold_teacher, limits.max_yaw_rate, limits.max_speed,
+                                   turn_cap=task.hold_turn_cap)
     states, actions, upright = student_runs(design, student, task.goals, task.steps, task.sim, starts, gains)
     drive = time.perf_counter() - tic
     tic = time.perf_counter()
     plans: np.ndarray | None
-    if task.search:
+    if task.hold_teacher:
+        labels, plans, zero_wins = applied_labels(actions, upright), None, 0
+    elif task.search:
         labels, plans = search_plans(actions, upright, task.every, WINDOW, task.search, task.search_std,
                                      np.random.default_rng(task.seed))
         zero_wins = 0
@@ -632,6 +665,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gain-jitter", type=float, default=0.0, metavar="G",
                     help="each run's actuators drive every joint at a gain drawn from [1 - G, 1 + G] times the "
                          "commanded velocity, so one side may push harder than the other (default 0: nominal)")
+    ap.add_argument("--hold-teacher", type=float, default=0.0, metavar="K",
+                    help="no model, no search: the student inside a heading hold of gain K [1/s] drives, and the "
+                         "actions it applied are the labels (distils the hold into the policy; default 0: off)")
+    ap.add_argument("--hold-turn-cap", type=float, default=None, metavar="RAD_S",
+                    help="with --hold-teacher: the hold's turn cap (policy.heading; default: none)")
     ap.add_argument("--designs", default=None, help="comma list (default: the run's training designs)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the goals")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the run's trajopt workers)")
@@ -649,18 +687,27 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--search must be 0 or more and --search-std above 0, got {args.search} and {args.search_std}")
     if args.search and (args.zero_seeds or args.model_iteration is not None):
         ap.error("--search plans with no model: leave out --model-iteration and --zero-seeds")
-    if not args.search and args.model_iteration is None:
-        ap.error("give --model-iteration (the teacher's model) or --search C")
+    if not is_rate(args.hold_teacher) or (args.hold_turn_cap is not None and not is_rate(args.hold_turn_cap)):
+        ap.error(f"--hold-teacher and --hold-turn-cap must be finite and >= 0, got {args.hold_teacher} and "
+                 f"{args.hold_turn_cap}")
+    if args.hold_turn_cap is not None and not args.hold_teacher:
+        ap.error("--hold-turn-cap needs --hold-teacher K")
+    if args.hold_teacher and (args.search or args.model_iteration is not None or args.zero_seeds or args.verify):
+        ap.error("--hold-teacher labels with the applied actions: leave out --search, --model-iteration, "
+                 "--zero-seeds and --verify")
+    if not args.search and not args.hold_teacher and args.model_iteration is None:
+        ap.error("give --model-iteration (the teacher's model), --search C or --hold-teacher K")
     cfg = load_config(args.run / "config.toml")
     model = args.run / f"iter{args.model_iteration}" / "model"
-    if not args.search and not (model / "manifest.json").exists():
+    if not args.search and not args.hold_teacher and not (model / "manifest.json").exists():
         ap.error(f"{model}: no model checkpoint (has iteration {args.model_iteration} run its model stage?)")
     names = args.designs.split(",") if args.designs else list(cfg.designs)
     workers = default_workers(args.workers if args.workers is not None else cfg.trajopt.workers)
     tasks = make_tasks(cfg, names, np.random.default_rng([args.seed, 20111]), args.runs, model, args.policy,
                        args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, args.verify,
                        search=args.search, search_std=args.search_std, start_noise_share=args.start_noise_share,
-                       search_tail=args.search_tail, gain_jitter=args.gain_jitter)
+                       search_tail=args.search_tail, gain_jitter=args.gain_jitter,
+                       hold_teacher=args.hold_teacher, hold_turn_cap=args.hold_turn_cap)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
@@ -674,7 +721,8 @@ def main(argv: list[str] | None = None) -> int:
                "runs": args.runs, "steps": tasks[0].steps, "every": args.every, "iterations": tasks[0].iterations,
                "zero_seeds": args.zero_seeds, "verify": tasks[0].verify, "search": args.search,
                "search_std": args.search_std, "start_noise_share": args.start_noise_share,
-               "search_tail": args.search_tail, "gain_jitter": args.gain_jitter, "seed": args.seed, "seconds": time.perf_counter() - tic,
+               "search_tail": args.search_tail, "gain_jitter": args.gain_jitter,
+               "hold_teacher": args.hold_teacher, "hold_turn_cap": args.hold_turn_cap, "seed": args.seed, "seconds": time.perf_counter() - tic,
                "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -13,6 +13,7 @@ from modules_hw.design import Design
 from policy.bc import BCData, bc_pairs
 from policy.dagger import (
     DaggerData,
+    applied_labels,
     dagger_pairs,
     label_states,
     load_dagger,
@@ -396,3 +397,29 @@ def test_runs_with_actuator_gains_drive_another_robot_and_are_checked_on_it() ->
     assert g.shape == (50, 8) and g.min() >= 0.75 and g.max() <= 1.25 and g.std() > 0.1
     np.testing.assert_array_equal(task(0.25, 3).gains(8), g)  # seeded
     assert not np.array_equal(task(0.25, 4).gains(8), g)
+
+
+def test_a_teacher_that_drove_labels_its_own_actions_from_step_one_while_upright() -> None:
+    actions = np.arange(2 * 5 * 2, dtype=float).reshape(2, 5, 2)
+    upright = np.ones((2, 5), bool)
+    upright[1, 2:] = False  # run 1 flipped in step 2: the states after it are not labelled
+    labels = applied_labels(actions, upright)
+    labelled = np.isfinite(labels).all(-1)
+    np.testing.assert_array_equal(labelled, [[False, True, True, True, True], [False, True, True, False, False]])
+    np.testing.assert_array_equal(labels[labelled], actions[labelled])
+    assert np.isnan(labels[~labelled]).all()
+
+
+def test_student_runs_reset_a_controller_that_has_state_before_each_run() -> None:
+    calls: list[str] = []
+
+    class Stateful:
+        def reset(self) -> None:
+            calls.append("reset")
+
+        def __call__(self, module_states: list[np.ndarray], goal: np.ndarray) -> np.ndarray:
+            calls.append("act")
+            return np.zeros(CAR.num_joints)
+
+    student_runs(CAR, Stateful(), np.array([[0.1, 0.0, 0.0], [0.0, 0.1, 0.0]]), 2)
+    assert calls == ["reset", "act", "act"] * 2

@@ -219,7 +219,7 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     with pytest.raises(SystemExit):
         bc_rerun(["--run", str(run), "--iteration", "1,x", "--steps", "5", "--out", str(tmp_path / "bad")])
     # DAgger: the run's policy drives, the teacher plans on iteration 2's model at the states it reached
-    from policy.dagger import load_dagger
+    from policy.dagger import load_dagger, student_runs
     from policy.dagger import main as dagger
 
     assert dagger(["--run", str(run), "--model-iteration", "2", "--policy", str(run / "policy"), "--runs", "2",
@@ -263,8 +263,24 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     assert not np.allclose(found.states[0, 0], found.states[1, 0])  # every run from its own perturbed start
     moved = ~np.isclose(found.labels, found.actions, atol=1e-6).all(-1) & found.labelled
     assert int(moved.sum()) == sum(d["teacher_labels"] for d in searched["designs"] if d["design"] == "lnllnl")
+    # the hold teacher: the student inside a heading hold drives, and the actions it applied are the labels
+    assert dagger(["--run", str(run), "--policy", str(run / "policy"), "--runs", "2", "--steps", "8", "--workers",
+                   "1", "--hold-teacher", "4", "--hold-turn-cap", "0.5", "--out", str(tmp_path / "hold")]) == 0
+    held = load_dagger(tmp_path / "hold" / "lnllnl.npz")
+    hold_summary = json.loads((tmp_path / "hold" / "summary.json").read_text())
+    assert (hold_summary["hold_teacher"], hold_summary["hold_turn_cap"], hold_summary["verify"]) == (4, 0.5, False)
+    assert not held.labelled[:, 0].any() and held.labelled[:, 1:][held.upright[:, :-1]].all()
+    np.testing.assert_array_equal(held.labels[held.labelled], held.actions[held.labelled])
+    from policy.mbrl import CheckpointPolicy
+
+    lnllnl = Design.from_name("lnllnl")
+    alone = student_runs(lnllnl, CheckpointPolicy(run / "policy", heading_hold=0.0)(lnllnl), held.goals, 8,
+                         load_config(run / "config.toml").sim.world())[1]
+    assert np.abs(alone - held.actions).max() > 1e-4  # the hold was in force: the student alone acts otherwise
     for bad in (["--search", "4", "--model-iteration", "2"], ["--search", "4", "--search-std", "0"], [],
-                ["--search", "4", "--start-noise-share", "2"], ["--search", "4", "--search-tail", "-1"]):
+                ["--search", "4", "--start-noise-share", "2"], ["--search", "4", "--search-tail", "-1"],
+                ["--hold-teacher", "4", "--search", "4"], ["--hold-teacher", "4", "--verify"],
+                ["--hold-teacher", "-1"], ["--hold-turn-cap", "0.5"], ["--hold-teacher", "nan"]):
         with pytest.raises(SystemExit):
             dagger(["--run", str(run), "--policy", str(run / "policy"), "--out", str(tmp_path / "bad"), *bad])
     assert (run / "policy" / "weights.pt").read_bytes() == before  # the run is left alone
