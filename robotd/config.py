@@ -7,7 +7,7 @@ keys are errors. See ``configs/robot.example.toml`` for every key::
     [zenoh]      mode, listen, connect, multicast_scouting
     [backend]    name, and [backend.options] passed to the backend
     [policy]     path (absent: the shipped policy)
-    [control]    goal_timeout, velocity_scale, torque_scale, heading_hold
+    [control]    goal_timeout, velocity_scale, torque_scale, heading_hold, heading_turn_cap
     [daemon]     status_period, settle, query_timeout
     [telemetry]  save, connect, serve, queue_size
 """

@@ -64,8 +64,12 @@ class ControlSettings:
     """Fraction of each joint's effort the feed-forward torque is clamped to (0-1]."""
     heading_hold: float | None = None
     """Gain [1/s] of the heading hold around the policy (:mod:`policy.heading`: the goal's yaw rate
-    corrected by the integrated gyro error); 0: off; None: the checkpoint's ``inference.heading_hold``.
-    The hold's turn cap is always the checkpoint's (``inference.heading_turn_cap``)."""
+    corrected by the integrated gyro error); 0: off; None: the checkpoint's ``inference.heading_hold``."""
+    heading_turn_cap: float | None = None
+    """The heading hold's turn cap [rad/s]: it never asks for a turn faster than max(|goal yaw rate|, this)
+    (:attr:`policy.heading.HeadingHold.turn_cap`); None: the checkpoint's ``inference.heading_turn_cap``
+    (none for the shipped policy). Legged designs that stall when asked to turn near the yaw-rate limit
+    turn better with a cap of about 0.85 rad/s (docs/policy_report.md, "Heading hold")."""
 
     def __post_init__(self) -> None:
         if self.goal_timeout <= 0:
@@ -74,10 +78,16 @@ class ControlSettings:
             raise ValueError("velocity_scale and torque_scale must lie in (0, 1]")
         if self.heading_hold is not None and not is_rate(self.heading_hold):
             raise ValueError(f"heading_hold must be a gain >= 0 [1/s] (0: off), got {self.heading_hold!r}")
+        if self.heading_turn_cap is not None and not is_rate(self.heading_turn_cap):
+            raise ValueError(f"heading_turn_cap must be a yaw rate >= 0 [rad/s], got {self.heading_turn_cap!r}")
 
     def heading_hold_gain(self, policy: PolicySource) -> float:
         """The heading-hold gain in force with ``policy``: this setting, else the checkpoint's (0: off)."""
         return float(self.heading_hold if self.heading_hold is not None else getattr(policy, "heading_hold", 0.0))
+
+    def heading_turn_cap_in_force(self, policy: PolicySource) -> float | None:
+        """The heading hold's turn cap with ``policy``: this setting, else the checkpoint's (None: none)."""
+        return self.heading_turn_cap if self.heading_turn_cap is not None else getattr(policy, "heading_turn_cap", None)
 
 
 @dataclass(frozen=True)
@@ -155,7 +165,7 @@ class Controller:
         self.warmup_s = 0.0
         """How long the policy's warm-up forward for the latest design took [s]."""
         gain, lim = settings.heading_hold_gain(policy), self._goal_limits
-        cap = getattr(policy, "heading_turn_cap", None)
+        cap = settings.heading_turn_cap_in_force(policy)
         self.heading_hold = HeadingHold(gain, lim.max_yaw_rate, lim.max_speed, turn_cap=cap) if gain else None
         """The heading hold around the policy (None: off); reset at every tick that is not driving
         (no valid goal, not ACTIVE), so each drive starts from the heading the robot has then."""

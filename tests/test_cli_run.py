@@ -58,6 +58,7 @@ def test_example_config_parses() -> None:
         ({"zenoh": {"listen": "tcp/1.2.3.4:1"}}, "zenoh.listen must be a list of strings"),
         ({"control": {"goal_timeout": "fast"}}, "control.goal_timeout must be a float"),
         ({"control": {"goal_timeout": -1.0}}, "goal_timeout must be positive"),
+        ({"control": {"heading_turn_cap": -0.5}}, "heading_turn_cap must be a yaw rate >= 0"),
         ({"daemon": {"robot": "x"}}, "unknown key 'daemon.robot'"),
         ({"robot": "a/b"}, "robot must be a name"),
         ({"telemetry": {"queue_size": 1.5}}, "telemetry.queue_size must be a int"),

@@ -177,18 +177,25 @@ def test_the_daemon_turns_a_drifting_body_back_and_starts_afresh_after_a_pause()
     assert ctl.state == State.ACTIVE and ctl.heading_hold.error == pytest.approx(-0.3 * DT), "driving again"
 
 
-def test_the_daemon_takes_the_turn_cap_from_the_checkpoint() -> None:
+def test_the_daemon_takes_the_turn_cap_from_the_checkpoint_unless_the_config_sets_one() -> None:
     policy = RecordingPolicy()
     policy.heading_hold, policy.heading_turn_cap = 4.0, 0.85  # type: ignore[attr-defined]
     ctl = Controller(FakeBackend(), policy, ControlSettings(heading_hold=2.0), clock=lambda: 0.0)
     assert ctl.heading_hold is not None and (ctl.heading_hold.gain, ctl.heading_hold.turn_cap) == (2.0, 0.85)
     assert Controller(FakeBackend(), RecordingPolicy(), clock=lambda: 0.0).heading_hold is None, "no hold asked"
+    mine = Controller(FakeBackend(), policy, ControlSettings(heading_turn_cap=0.5), clock=lambda: 0.0)
+    assert mine.heading_hold is not None and (mine.heading_hold.gain, mine.heading_hold.turn_cap) == (4.0, 0.5)
+    capped = Controller(FakeBackend(), RecordingPolicy(), ControlSettings(heading_hold=4.0, heading_turn_cap=0.85),
+                        clock=lambda: 0.0)
+    assert capped.heading_hold is not None and capped.heading_hold.turn_cap == 0.85, "a cap the checkpoint has not"
 
 
 def test_control_settings_refuse_a_bad_gain() -> None:
     for bad in (-0.5, float("inf"), True):
         with pytest.raises(ValueError, match="heading_hold"):
             ControlSettings(heading_hold=bad)  # type: ignore[arg-type]
+        with pytest.raises(ValueError, match="heading_turn_cap"):
+            ControlSettings(heading_turn_cap=bad)  # type: ignore[arg-type]
 
 
 @pytest.mark.slow
