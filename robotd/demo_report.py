@@ -86,6 +86,7 @@ def summarise(
         "goals": "gamepad" if settings.gamepad else "scripted",
         "policy": policy.description,
         "heading_hold": hold.gain if (hold := daemon.controller.heading_hold) is not None else 0.0,
+        "heading_turn_cap": hold.turn_cap if hold is not None else None,
         "dt": dt,
         "ticks": log.ticks,
         "segments": segments,

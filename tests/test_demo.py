@@ -32,6 +32,7 @@ def test_demo_json_summary_with_hotplug(tmp_path: Path) -> None:
     shipped = json.loads((SHIPPED_POLICY / "manifest.json").read_text())
     assert summary["world"] == sim_of_manifest(shipped).describe(), "the shipped policy's training world"
     assert summary["heading_hold"] == shipped["inference"]["heading_hold"], "the daemon runs the checkpoint's hold"
+    assert summary["heading_turn_cap"] == shipped["inference"].get("heading_turn_cap"), "and the checkpoint's cap"
     assert summary["designs"] == ["llllll", "lnllll"], "hot-plug: port 2's leg unplugged mid-run"
     segs = summary["segments"]
     assert [s["name"] for s in segs] == ["+x", "+y", "+yaw", "-x", "-y", "-yaw"]
