@@ -519,7 +519,7 @@ def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, 
                zero_seeds: bool = False, verify: bool = False, search: int = 0,
                search_std: float = 0.15, start_noise_share: float = 0.0, search_tail: int = 0,
                gain_jitter: float = 0.0, hold_teacher: float = 0.0,
-               hold_turn_cap: float | None = None) -> list[DaggerTask]:
+               hold_turn_cap: float | None = None, turn_std: float = 0.3) -> list[DaggerTask]:
     """One task per design of ``names`` under the run config ``cfg`` (:class:`policy.mbrl_config.MBRLConfig`):
     ``runs`` goals each from ``rng``, labels to ``out/NAME.npz``; ``steps`` (default: the MPC run length),
     ``iterations`` (default: ``trajopt.iters_first``), ``zero_seeds`` (:func:`label_states`) and ``verify``
@@ -527,9 +527,12 @@ def make_tasks(cfg: Any, names: list[str], rng: np.random.Generator, runs: int, 
     check chooses between), ``search``/``search_std`` (:func:`search_plans`: no model; the offsets' seeds are
     drawn from ``rng`` too) and ``start_noise_share``
     (:attr:`DaggerTask.start_noise_share`), ``search_tail`` (:attr:`DaggerTask.search_tail`), ``gain_jitter``
-    (:attr:`DaggerTask.gain_jitter`), ``hold_teacher``/``hold_turn_cap`` (:attr:`DaggerTask.hold_teacher`)."""
+    (:attr:`DaggerTask.gain_jitter`), ``hold_teacher``/``hold_turn_cap`` (:attr:`DaggerTask.hold_teacher`);
+    ``turn_std``: the goals' turning-rate std as a fraction of the yaw-rate limit (the paper's 0.3;
+    :func:`policy.goals.sample_goal_velocities`)."""
     t = cfg.trajopt
-    return [DaggerTask(n, sample_goal_velocities(rng, runs, stratified=t.stratified_goals), model, policy,
+    return [DaggerTask(n, sample_goal_velocities(rng, runs, turn_std=turn_std, stratified=t.stratified_goals),
+                       model, policy,
                        out / f"{n}.npz", steps or t.replans * t.execute, every, iterations or t.iters_first,
                        t.horizon, t.gait_amplitude, cfg.sim.world(), 1 if workers > 1 else cfg.threads, zero_seeds,
                        verify or bool(search), search=search, search_std=search_std, search_tail=search_tail,
@@ -670,6 +673,9 @@ def main(argv: list[str] | None = None) -> int:
                          "actions it applied are the labels (distils the hold into the policy; default 0: off)")
     ap.add_argument("--hold-turn-cap", type=float, default=None, metavar="RAD_S",
                     help="with --hold-teacher: the hold's turn cap (policy.heading; default: none)")
+    ap.add_argument("--turn-std", type=float, default=0.3, metavar="F",
+                    help="the goals' turning-rate std as a fraction of the yaw-rate limit, clipped at the limit "
+                         "(default 0.3, the paper's training goals)")
     ap.add_argument("--designs", default=None, help="comma list (default: the run's training designs)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the goals")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the run's trajopt workers)")
@@ -690,6 +696,8 @@ def main(argv: list[str] | None = None) -> int:
     if not is_rate(args.hold_teacher) or (args.hold_turn_cap is not None and not is_rate(args.hold_turn_cap)):
         ap.error(f"--hold-teacher and --hold-turn-cap must be finite and >= 0, got {args.hold_teacher} and "
                  f"{args.hold_turn_cap}")
+    if not is_rate(args.turn_std):
+        ap.error(f"--turn-std must be finite and >= 0, got {args.turn_std}")
     if args.hold_turn_cap is not None and not args.hold_teacher:
         ap.error("--hold-turn-cap needs --hold-teacher K")
     if args.hold_teacher and (args.search or args.model_iteration is not None or args.zero_seeds or args.verify):
@@ -707,7 +715,7 @@ def main(argv: list[str] | None = None) -> int:
                        args.out, args.every, workers, args.steps, args.iterations, args.zero_seeds, args.verify,
                        search=args.search, search_std=args.search_std, start_noise_share=args.start_noise_share,
                        search_tail=args.search_tail, gain_jitter=args.gain_jitter,
-                       hold_teacher=args.hold_teacher, hold_turn_cap=args.hold_turn_cap)
+                       hold_teacher=args.hold_teacher, hold_turn_cap=args.hold_turn_cap, turn_std=args.turn_std)
     args.out.mkdir(parents=True, exist_ok=True)
     tic = time.perf_counter()
     outs = label_designs(tasks, workers)
@@ -722,7 +730,8 @@ def main(argv: list[str] | None = None) -> int:
                "zero_seeds": args.zero_seeds, "verify": tasks[0].verify, "search": args.search,
                "search_std": args.search_std, "start_noise_share": args.start_noise_share,
                "search_tail": args.search_tail, "gain_jitter": args.gain_jitter,
-               "hold_teacher": args.hold_teacher, "hold_turn_cap": args.hold_turn_cap, "seed": args.seed, "seconds": time.perf_counter() - tic,
+               "hold_teacher": args.hold_teacher, "hold_turn_cap": args.hold_turn_cap, "turn_std": args.turn_std,
+               "seed": args.seed, "seconds": time.perf_counter() - tic,
                "designs": outs,
                **summarise(outs)}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))

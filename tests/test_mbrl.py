@@ -11,6 +11,7 @@ import sys
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -280,7 +281,8 @@ def test_tiny_run_resumes_after_a_kill_extends_and_ships_a_loadable_policy(tmp_p
     for bad in (["--search", "4", "--model-iteration", "2"], ["--search", "4", "--search-std", "0"], [],
                 ["--search", "4", "--start-noise-share", "2"], ["--search", "4", "--search-tail", "-1"],
                 ["--hold-teacher", "4", "--search", "4"], ["--hold-teacher", "4", "--verify"],
-                ["--hold-teacher", "-1"], ["--hold-turn-cap", "0.5"], ["--hold-teacher", "nan"]):
+                ["--hold-teacher", "-1"], ["--hold-turn-cap", "0.5"], ["--hold-teacher", "nan"],
+                ["--search", "4", "--turn-std", "-1"]):
         with pytest.raises(SystemExit):
             dagger(["--run", str(run), "--policy", str(run / "policy"), "--out", str(tmp_path / "bad"), *bad])
     assert (run / "policy" / "weights.pt").read_bytes() == before  # the run is left alone
@@ -1090,3 +1092,15 @@ def test_model_mirror_trains_on_every_episode_and_its_mirror_image(tmp_path: Pat
     merged = mbrl_model.with_mirror_episodes({"lwllnw": left, "wnllwl": right})
     assert merged["lwllnw"].num_episodes == 5 and merged["wnllwl"].num_episodes == 5
     np.testing.assert_allclose(merged["lwllnw"].states[2:], mbrl_model.mirror_rollouts(right).states, atol=1e-6)
+
+
+def test_dagger_goals_turn_with_the_spread_asked_for(tmp_path: Path) -> None:
+    from policy.dagger import make_tasks
+
+    cfg = load_config(_write(tmp_path / "tiny.toml", TINY))
+    kw: dict[str, Any] = {"runs": 400, "model": tmp_path, "policy": tmp_path, "out": tmp_path, "every": 2, "workers": 1}
+    paper = make_tasks(cfg, ["wnwwnw"], np.random.default_rng(0), **kw)[0].goals
+    wide = make_tasks(cfg, ["wnwwnw"], np.random.default_rng(0), turn_std=1.0, **kw)[0].goals
+    assert paper[:, 2].std() == pytest.approx(0.3 * 1.1, rel=0.15), "the paper's training goals by default"
+    assert wide[:, 2].std() > 2.0 * paper[:, 2].std() and np.abs(wide[:, 2]).max() <= 1.1
+    np.testing.assert_array_equal(wide[:, :2], paper[:, :2])  # only the turning rate is drawn wider
