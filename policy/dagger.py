@@ -43,7 +43,8 @@ With ``--hold-teacher K`` (not the paper's) the teacher is the student inside a 
 (:mod:`policy.heading`; ``--hold-turn-cap``): that closed loop drives the runs, and every upright state from
 step 1 on is labelled with the action it applied. Cloning those pairs distils the hold's correction, a
 design- and goal-dependent bias on the yaw rate, into the policy alone, which has no memory to integrate
-a heading error itself (docs/policy_report.md, "The hold distilled into the policy").
+a heading error itself (docs/policy_report.md, "Checking the turn cap on fresh goals": on the validation
+goals it lifts the policy alone, not the policy inside the hold).
 
 Writes ``OUT/NAME.npz`` per design (format ``robotd-dagger`` 1: not MPC
 data, so the model refit never reads it) and ``OUT/summary.json``;
@@ -583,9 +584,9 @@ def _label_design(task: DaggerTask) -> dict[str, Any]:
     design = Design.from_name(task.design)
     tic = time.perf_counter()
     starts, gains = task.starts(), task.gains(design.num_joints)
-    # the student alone (no heading hold): its states are labelled for the goal it is given
+    # the student alone (no heading hold): its states are labelled for the goal it is given ...
     student = CheckpointPolicy(task.policy, heading_hold=0.0)(design)
-    if task.hold_teacher:  # the teacher drives: the student inside a heading hold
+    if task.hold_teacher:  # ... unless the teacher drives: the student inside a heading hold
         limits = student.limits
         student.hold = HeadingHold(task.hold_teacher, limits.max_yaw_rate, limits.max_speed,
                                    turn_cap=task.hold_turn_cap)
