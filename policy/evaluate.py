@@ -29,6 +29,7 @@ import numpy as np
 
 from modules_hw.design import Design
 from policy.goals import (
+    AXIS_SCALE,
     DEFAULT_LIMITS,
     TEST_GOAL_NAMES,
     VALIDATION_GOALS,
@@ -177,13 +178,15 @@ class EvalSettings:
     :attr:`sim_backend.env.ModularEnv.velocity_gains`): how well does a policy cope with actuators that
     run fast or slow, one side against the other? 0 (the paper's test): the nominal robot."""
     goals: str = "test"
-    """The goal set (:data:`policy.goals.GOAL_SETS`): ``"test"``, the paper's six test goals, or
+    """The goal set (:data:`policy.goals.GOAL_SETS`): ``"test"``, the paper's six test goals,
     ``"validation"``, held-out goals on the same scale for choosing among policies without
-    touching the test figures."""
+    touching the test figures, or ``"axis"``, the test goals' directions at ``goal_scale``."""
     goal_count: int = VALIDATION_GOALS
     """With ``goals = "validation"``: how many."""
     goal_seed: int = 0
     """With ``goals = "validation"``: the seed they are drawn from."""
+    goal_scale: float = AXIS_SCALE
+    """With ``goals = "axis"``: the fraction of the goal limits (not the test goals' 0.75)."""
     sim: SimConfig | None = None
     """The simulated world (None: ``SimConfig()``, rigid contacts); a training run evaluates in its
     ``[sim]`` world, ``robotd eval`` in the world the policy was trained in unless told otherwise, e.g.
@@ -191,7 +194,7 @@ class EvalSettings:
 
     def goal_set(self) -> tuple[tuple[str, ...], np.ndarray]:
         """(names, velocities ``[k, 3]``) of the goals each design runs."""
-        return goal_set(self.goals, self.limits, self.goal_count, self.goal_seed)
+        return goal_set(self.goals, self.limits, self.goal_count, self.goal_seed, self.goal_scale)
 
     def gains(self, goal: int, joints: int) -> np.ndarray:
         """The actuator gains of goal ``goal``'s run on a design of ``joints`` joints (all ones without

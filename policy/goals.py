@@ -121,18 +121,31 @@ def validation_goal_velocities(
     return direction * scale
 
 
-GOAL_SETS: tuple[str, ...] = ("test", "validation")
-"""The goal sets an evaluation can run: the paper's six test goals, or :func:`validation_goal_velocities`."""
+AXIS_SCALE = 0.5
+"""Default fraction of the goal limits of the ``axis`` goal set (the test goals are at 0.75)."""
+
+GOAL_SETS: tuple[str, ...] = ("test", "validation", "axis")
+"""The goal sets an evaluation can run: the paper's six test goals, :func:`validation_goal_velocities`, or
+``axis``: the six test goals' directions at another fraction of the limits (``scale``). The validation goals
+are oblique, so they hardly hold a pure turn or a straight run from a left/right symmetric rest, two cases
+where the test goals told policies apart (docs/policy_report.md, "Checking the turn cap on fresh goals");
+axis goals at another scale do, without touching the test goals."""
 
 
 def goal_set(
-    name: str, limits: GoalLimits = DEFAULT_LIMITS, n: int = VALIDATION_GOALS, seed: int = 0
+    name: str, limits: GoalLimits = DEFAULT_LIMITS, n: int = VALIDATION_GOALS, seed: int = 0,
+    scale: float = AXIS_SCALE,
 ) -> tuple[tuple[str, ...], np.ndarray]:
-    """(names, velocities ``[k, 3]``) of the goal set ``name`` (``n`` and ``seed``: validation goals only)."""
+    """(names, velocities ``[k, 3]``) of the goal set ``name`` (``n`` and ``seed``: validation goals only;
+    ``scale``: axis goals only, a fraction of the limits in (0, 1] other than the test goals' 0.75)."""
     if name == "test":
         return TEST_GOAL_NAMES, test_goal_velocities(limits)
     if name == "validation":
         return tuple(f"v{k + 1}" for k in range(n)), validation_goal_velocities(limits, n, seed)
+    if name == "axis":
+        if not (0.0 < scale <= 1.0) or abs(scale - 0.75) < 1e-9:
+            raise ValueError(f"axis goals need a scale in (0, 1] other than the test goals' 0.75, got {scale!r}")
+        return tuple(f"{g}@{scale:g}" for g in TEST_GOAL_NAMES), test_goal_velocities(limits, scale)
     raise ValueError(f"unknown goal set {name!r}: expected one of {', '.join(GOAL_SETS)}")
 
 

@@ -48,7 +48,13 @@ def test_goal_set_names_each_goal_and_refuses_unknown_sets() -> None:
     names, velocities = goal_set("validation", n=4, seed=1)
     assert names == ("v1", "v2", "v3", "v4")
     np.testing.assert_array_equal(velocities, validation_goal_velocities(n=4, seed=1))
-    with pytest.raises(ValueError, match="unknown goal set 'train': expected one of test, validation"):
+    names, velocities = goal_set("axis", scale=0.5)
+    assert names == ("+x@0.5", "+y@0.5", "+yaw@0.5", "-x@0.5", "-y@0.5", "-yaw@0.5")
+    np.testing.assert_allclose(velocities, test_goal_velocities() * 0.5 / 0.75)  # the test goals' directions
+    for bad in (0.75, 0.0, 1.2):
+        with pytest.raises(ValueError, match="other than the test goals' 0.75"):
+            goal_set("axis", scale=bad)
+    with pytest.raises(ValueError, match="unknown goal set 'train': expected one of test, validation, axis"):
         goal_set("train")
 
 
@@ -106,8 +112,17 @@ def test_eval_command_runs_validation_goals_and_refuses_their_options_alone(tmp_
     assert js["goals"] == ["v1", "v2", "v3"] and len(js["designs"]["wnwwnw"]["per_goal"]) == 3
     np.testing.assert_allclose(js["goal_velocities"], validation_goal_velocities(n=3, seed=7), atol=1e-6)
     assert (tmp_path / "eval" / "eval.csv").read_text().startswith("design,set,mean,v1,v2,v3,flipped")
+    proc = run("--goals", "axis", "--goal-scale", "0.4", "--json")
+    assert proc.returncode == 0, proc.stderr
+    js = json.loads(proc.stdout)
+    assert js["goals"] == [f"{g}@0.4" for g in TEST_GOAL_NAMES]
+    np.testing.assert_allclose(js["goal_velocities"], test_goal_velocities(fraction=0.4), atol=1e-6)
     for extra, message in [(("--goal-seed", "2"), "give them with --goals validation"),
                            (("--goal-count", "4"), "give them with --goals validation"),
+                           (("--goals", "axis", "--goal-seed", "2"), "give them with --goals validation"),
+                           (("--goal-scale", "0.5"), "give it with --goals axis"),
+                           (("--goals", "axis", "--goal-scale", "0.75"), "not be the test goals' 0.75"),
+                           (("--goals", "axis", "--goal-scale", "1.5"), "--goal-scale must lie in (0, 1]"),
                            (("--goals", "validation", "--goal-count", "0"), "--goal-count must be at least 1")]:
         bad = run(*extra)
         assert bad.returncode == 2 and message in bad.stderr, (extra, bad.stderr)

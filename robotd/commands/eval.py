@@ -33,7 +33,10 @@ The world used is printed to stderr.
 (``policy.goals.validation_goal_velocities``: ``--goal-count`` seeded random
 points, from ``--goal-seed``, of the sphere whose poles are the six test
 goals): a figure to choose among policies by, so that the test goals'
-figures stay free of the choice.
+figures stay free of the choice. ``--goals axis`` runs the test goals'
+six directions at another fraction of the limits (``--goal-scale``,
+default 0.5): straight runs and pure turns, which oblique validation goals
+hardly hold.
 """
 
 from __future__ import annotations
@@ -67,15 +70,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 0: the nominal robot)")
     p.add_argument("--seed", type=int, default=None,
                    help="with --start-noise or --gain-jitter: seed of the first test goal's draw (default 0)")
-    from policy.goals import GOAL_SETS, VALIDATION_GOALS
+    from policy.goals import AXIS_SCALE, GOAL_SETS, VALIDATION_GOALS
 
     p.add_argument("--goals", choices=GOAL_SETS, default="test",
-                   help="the paper's six test goals (default), or held-out validation goals on the same scale "
-                        "for choosing among policies")
+                   help="the paper's six test goals (default), held-out validation goals on the same scale "
+                        "for choosing among policies, or axis: the test goals' directions at --goal-scale")
     p.add_argument("--goal-count", type=int, default=None,
                    help=f"with --goals validation: how many goals (default {VALIDATION_GOALS})")
     p.add_argument("--goal-seed", type=int, default=None,
                    help="with --goals validation: the seed the goals are drawn from (default 0)")
+    p.add_argument("--goal-scale", type=float, default=None,
+                   help=f"with --goals axis: the fraction of the goal limits the six axis goals run at "
+                        f"(default {AXIS_SCALE}; not the test goals' 0.75)")
     p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                    help="average each action with the mirror image of the action for the mirrored situation "
                         "(policy.runtime.PolicyRunner.act); default: the checkpoint's inference.mirror_average")
@@ -134,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     from policy import eval_report
     from policy.checkpoint import read_manifest
     from policy.evaluate import EvalSettings, default_workers, evaluate_designs
-    from policy.goals import VALIDATION_GOALS
+    from policy.goals import AXIS_SCALE, VALIDATION_GOALS
     from policy.heading import is_rate
     from policy.mbrl import CheckpointPolicy
     from robotd.errors import ConfigError
@@ -148,8 +154,13 @@ def run(args: argparse.Namespace) -> int:
                           "from the same settled rest pose on the same robot and the simulation is deterministic")
     if args.heading_hold is not None and not is_rate(args.heading_hold):
         raise ConfigError(f"--heading-hold must be a gain >= 0 [1/s] (0: off), got {args.heading_hold}")
-    if args.goals == "test" and (args.goal_count is not None or args.goal_seed is not None):
+    if args.goals != "validation" and (args.goal_count is not None or args.goal_seed is not None):
         raise ConfigError("--goal-count and --goal-seed choose validation goals: give them with --goals validation")
+    if args.goal_scale is not None and args.goals != "axis":
+        raise ConfigError("--goal-scale sets the axis goals' speed: give it with --goals axis")
+    scale = AXIS_SCALE if args.goal_scale is None else args.goal_scale
+    if args.goals == "axis" and not (0.0 < scale <= 1.0 and scale != 0.75):
+        raise ConfigError(f"--goal-scale must lie in (0, 1] and not be the test goals' 0.75, got {scale}")
     if args.goal_count is not None and args.goal_count < 1:
         raise ConfigError(f"--goal-count must be at least 1, got {args.goal_count}")
     names = _designs(args.designs)
@@ -163,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     settings = EvalSettings(windows=args.windows, start_noise=args.start_noise, seed=args.seed or 0, sim=sim,
                             gain_jitter=args.gain_jitter,
                             goals=args.goals, goal_count=args.goal_count or VALIDATION_GOALS,
-                            goal_seed=args.goal_seed or 0)
+                            goal_seed=args.goal_seed or 0, goal_scale=scale)
     workers = default_workers(args.workers)
     results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average, args.heading_hold), settings, workers,
                                        not args.quiet)
