@@ -31,11 +31,11 @@ from policy.checkpoint import load_checkpoint, save_checkpoint
 from policy.evaluate import EvalSettings, default_workers, evaluate_designs
 from policy.mbrl import CheckpointPolicy
 from policy.mbrl_config import sim_of_manifest
-from policy.runtime import PolicyRunner
+from policy.runtime import ASYMMETRIC, PolicyRunner
 from policy.torch_setup import configure_torch
 
 
-def export(src: Path, out: Path, mirror_average: bool, designs: str = "all", workers: int = 0,
+def export(src: Path, out: Path, mirror_average: bool | str, designs: str = "all", workers: int = 0,
            report: Path | None = None, progress: bool = True, heading_hold: float = 0.0,
            heading_turn_cap: float | None = None) -> dict[str, float]:
     """Write ``src`` to ``out`` with the inference settings and its evaluation; the set means."""
@@ -78,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="checkpoint directory to write (replaced)")
     ap.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=False,
                     help="set inference.mirror_average (default: off)")
+    ap.add_argument("--mirror-average-asymmetric", action="store_true",
+                    help="set inference.mirror_average = \"asymmetric\": mirror-average only on designs that are not "
+                         "their own mirror image (on one that is it keeps gaits that alternate sides from starting)")
     ap.add_argument("--heading-hold", type=float, default=0.0, metavar="K",
                     help="set inference.heading_hold, the heading-hold gain [1/s] (default 0: off)")
     ap.add_argument("--heading-turn-cap", type=float, default=None, metavar="RAD_S",
@@ -88,10 +91,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", type=Path, default=None, help="also write eval.csv/.md/.png here")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.mirror_average_asymmetric and args.mirror_average:
+        ap.error("give --mirror-average or --mirror-average-asymmetric, not both")
+    mirror = ASYMMETRIC if args.mirror_average_asymmetric else args.mirror_average
     configure_torch(1)
-    means = export(args.policy, args.out, args.mirror_average, args.designs, args.workers, args.report,
+    means = export(args.policy, args.out, mirror, args.designs, args.workers, args.report,
                    not args.quiet, args.heading_hold, args.heading_turn_cap)
-    print(json.dumps({"out": str(args.out), "mirror_average": args.mirror_average,
+    print(json.dumps({"out": str(args.out), "mirror_average": mirror,
                       "heading_hold": args.heading_hold, "heading_turn_cap": args.heading_turn_cap, **means}))
     return 0
 

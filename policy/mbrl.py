@@ -88,7 +88,8 @@ __all__ = ["Loop", "run_from_config", "check_resume", "EXTEND_MAY_CHANGE", "RESU
 class CheckpointPolicy:
     """A picklable controller factory: the policy checkpoint at ``path`` through PolicyRunner."""
 
-    def __init__(self, path: str | Path, mirror_average: bool | None = None, heading_hold: float | None = None) -> None:
+    def __init__(self, path: str | Path, mirror_average: bool | str | None = None,
+                 heading_hold: float | None = None) -> None:
         self.path = str(path)
         self.mirror_average = mirror_average
         """None: the checkpoint's own inference setting."""

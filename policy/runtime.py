@@ -33,7 +33,10 @@ from policy.goals import GoalLimits
 from policy.graph import GraphBatch
 from policy.heading import HeadingHold, is_rate
 
-__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "CompiledPlan"]
+__all__ = ["PolicyRunner", "PolicyOutputError", "PolicyInputError", "CompiledPlan", "ASYMMETRIC"]
+
+ASYMMETRIC = "asymmetric"
+"""``inference.mirror_average`` value: mirror-average only on designs that are not their own mirror image."""
 
 
 class PolicyOutputError(RobotdError, RuntimeError):
@@ -308,7 +311,7 @@ class PolicyRunner:
     """
 
     def __init__(self, net: nn.Module, manifest: Mapping[str, Any], design: Design | None = None,
-                 mirror_average: bool | None = None, heading_hold: float | None = None) -> None:
+                 mirror_average: bool | str | None = None, heading_hold: float | None = None) -> None:
         if manifest.get("kind") != "policy":
             raise ValueError(f"PolicyRunner needs a policy checkpoint, not a {manifest.get('kind')!r} one")
         self.net = net.eval()
@@ -318,12 +321,16 @@ class PolicyRunner:
         if overrides:
             self.manifest["inference"] = {**self.manifest.get("inference", {}), **overrides}
         inference = self.manifest.get("inference", {})
-        if not isinstance(inference, Mapping) or not isinstance(inference.get("mirror_average", False), bool):
-            raise CheckpointError(f"manifest 'inference' must be an object with a true/false 'mirror_average', "
-                                  f"got {inference!r}")
-        self.mirror_average = bool(inference.get("mirror_average", False))
-        """Average each output with the mirrored output for the mirrored inputs (:meth:`act`); the
-        manifest's ``inference.mirror_average`` unless given."""
+        if not isinstance(inference, Mapping) or not (
+                isinstance(setting := inference.get("mirror_average", False), bool) or setting == ASYMMETRIC):
+            raise CheckpointError(f"manifest 'inference' must be an object with a 'mirror_average' of true, false "
+                                  f"or {ASYMMETRIC!r}, got {inference!r}")
+        self.mirror_average: bool | str = setting
+        """Average each output with the mirrored output for the mirrored inputs (:meth:`act`): True, False,
+        or ``"asymmetric"``: only on a design that is not its own mirror image, since on one that is, from a
+        symmetric start and on a straight goal, the average keeps every command symmetric and no gait that
+        alternates sides can start (docs/policy_report.md). The manifest's ``inference.mirror_average``
+        unless given."""
         hold = inference.get("heading_hold", 0.0)
         if not is_rate(hold):
             raise CheckpointError(f"manifest 'inference.heading_hold' must be a gain >= 0 [1/s] (0: off), "
@@ -348,7 +355,7 @@ class PolicyRunner:
 
     @classmethod
     def from_checkpoint(cls, source: str | Path | tuple[nn.Module, Mapping[str, Any]],
-                        design: Design | None = None, mirror_average: bool | None = None,
+                        design: Design | None = None, mirror_average: bool | str | None = None,
                         heading_hold: float | None = None) -> PolicyRunner:
         """From a checkpoint directory or an already loaded ``(module, manifest)``."""
         if isinstance(source, tuple):
@@ -356,6 +363,10 @@ class PolicyRunner:
         else:
             net, manifest = load_checkpoint(source, kind="policy")
         return cls(net, manifest, design, mirror_average, heading_hold)
+
+    def averages(self, design: Design) -> bool:
+        """Whether :meth:`act` mirror-averages on ``design`` (:attr:`mirror_average`)."""
+        return self.mirror_average is True or (self.mirror_average == ASYMMETRIC and not design.is_symmetric())
 
     def for_design(self, design: Design) -> PolicyRunner:
         """A runner for another design with the same weights (and the same inference settings)."""
@@ -394,7 +405,7 @@ class PolicyRunner:
                 spans.append(slice(0, 0) if at is None else slice(at.start + r * d, at.start + (r + 1) * d))
             self._spans = spans
         self._twin: PolicyRunner | None = None
-        if self.mirror_average:
+        if self.averages(design):
             from policy.mirror import policy_input_mirror
 
             twin = design.mirror()

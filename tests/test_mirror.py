@@ -177,3 +177,34 @@ def test_export_sets_the_inference_setting_and_stores_its_evaluation(tmp_path: P
     with pytest.raises(CheckpointError, match="mirror_average"):
         PolicyRunner(net, {**bad, "inference": {"mirror_average": "yes"}})
 
+
+
+def test_asymmetric_mirror_averaging_leaves_designs_that_are_their_own_mirror_alone(tmp_path: Path) -> None:
+    """inference.mirror_average = "asymmetric": the average on a design that is not its own mirror image
+    (the same as True there), the network's own output on one that is (the same as False), so a symmetric
+    legged design may still break symmetry with an alternating gait."""
+    from policy.checkpoint import CheckpointError, fresh_policy_checkpoint, load_checkpoint
+    from policy.export import main
+    from policy.gnn import GNNConfig
+    from policy.layouts import policy_inputs
+    from policy.runtime import ASYMMETRIC, PolicyRunner
+
+    path = fresh_policy_checkpoint(tmp_path / "p", config=GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32))
+    net, manifest = load_checkpoint(path, kind="policy")
+    rng = np.random.default_rng(7)
+    for name, symmetric in (("lwllnw", False), ("llllll", True), ("wnwwnw", True)):
+        design = Design.from_name(name)
+        states = [rng.normal(0.0, 0.5, design.catalog[m.type].state_dim) for m in design.modules]
+        inputs = policy_inputs(design, states, np.array([0.1, -0.05, 0.2]))
+        asym = PolicyRunner(net, manifest, design, mirror_average=ASYMMETRIC)
+        same = PolicyRunner(net, manifest, design, mirror_average=not symmetric)
+        assert asym.averages(design) is (not symmetric) and asym.for_design(design).mirror_average == ASYMMETRIC
+        np.testing.assert_array_equal(np.concatenate(asym.act(inputs)), np.concatenate(same.act(inputs)))
+    with pytest.raises(CheckpointError, match="'mirror_average' of true, false or 'asymmetric'"):
+        PolicyRunner(net, {**manifest, "inference": {"mirror_average": "symmetric"}})
+    assert main(["--policy", str(path), "--out", str(tmp_path / "out"), "--mirror-average-asymmetric",
+                 "--designs", "lwllnw", "--workers", "1", "--quiet"]) == 0
+    assert PolicyRunner.from_checkpoint(tmp_path / "out").mirror_average == ASYMMETRIC
+    with pytest.raises(SystemExit):
+        main(["--policy", str(path), "--out", str(tmp_path / "bad"), "--mirror-average",
+              "--mirror-average-asymmetric"])

@@ -123,6 +123,7 @@ def test_eval_command_runs_validation_goals_and_refuses_their_options_alone(tmp_
                            (("--goal-scale", "0.5"), "give it with --goals axis"),
                            (("--goals", "axis", "--goal-scale", "0.75"), "not be the test goals' 0.75"),
                            (("--goals", "axis", "--goal-scale", "1.5"), "--goal-scale must lie in (0, 1]"),
-                           (("--goals", "validation", "--goal-count", "0"), "--goal-count must be at least 1")]:
+                           (("--goals", "validation", "--goal-count", "0"), "--goal-count must be at least 1"),
+                           (("--mirror-average", "--mirror-average-asymmetric"), "one of them")]:
         bad = run(*extra)
         assert bad.returncode == 2 and message in bad.stderr, (extra, bad.stderr)

@@ -85,6 +85,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mirror-average", action=argparse.BooleanOptionalAction, default=None,
                    help="average each action with the mirror image of the action for the mirrored situation "
                         "(policy.runtime.PolicyRunner.act); default: the checkpoint's inference.mirror_average")
+    p.add_argument("--mirror-average-asymmetric", action="store_true",
+                   help="mirror-average only on designs that are not their own mirror image")
     p.add_argument("--heading-hold", type=float, default=None, metavar="K",
                    help="heading-hold gain [1/s] around the policy (policy.heading: the goal's yaw rate corrected "
                         "by the integrated gyro error); 0: the policy alone; default: the checkpoint's "
@@ -156,6 +158,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--heading-hold must be a gain >= 0 [1/s] (0: off), got {args.heading_hold}")
     if args.goals != "validation" and (args.goal_count is not None or args.goal_seed is not None):
         raise ConfigError("--goal-count and --goal-seed choose validation goals: give them with --goals validation")
+    if args.mirror_average_asymmetric and args.mirror_average is not None:
+        raise ConfigError("give --mirror-average, --no-mirror-average or --mirror-average-asymmetric, one of them")
+    mirror = "asymmetric" if args.mirror_average_asymmetric else args.mirror_average
     if args.goal_scale is not None and args.goals != "axis":
         raise ConfigError("--goal-scale sets the axis goals' speed: give it with --goals axis")
     scale = AXIS_SCALE if args.goal_scale is None else args.goal_scale
@@ -176,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
                             goals=args.goals, goal_count=args.goal_count or VALIDATION_GOALS,
                             goal_seed=args.goal_seed or 0, goal_scale=scale)
     workers = default_workers(args.workers)
-    results = {label: evaluate_designs(names, CheckpointPolicy(path, args.mirror_average, args.heading_hold), settings, workers,
+    results = {label: evaluate_designs(names, CheckpointPolicy(path, mirror, args.heading_hold), settings, workers,
                                        not args.quiet)
                for label, path in policies.items()}
     main = results["policy"]
