@@ -96,7 +96,7 @@ def test_shipped_policy_plan_matches_the_module_forward() -> None:
     """The static per-design plan gives the shipped weights' module outputs within 1e-5 on every design kind."""
     root = Path(__file__).resolve().parents[1] / "robotd" / "assets" / "policy"
     net, manifest = load_checkpoint(root, kind="policy")
-    base = PolicyRunner.from_checkpoint((net, manifest))
+    base = PolicyRunner.from_checkpoint((net, manifest), mirror_average=False)  # the network's own outputs
     for name in all_designs()[::7] + ["llllll", "wnwwnw", "lllllw"]:
         design = Design.from_name(name)
         runner = base.for_design(design)
