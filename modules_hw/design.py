@@ -191,6 +191,10 @@ class Design:
         ]
         return Design.from_modules(mods, self.catalog)
 
+    def count(self, type_name: str) -> int:
+        """How many modules of type ``type_name`` the design has (``count("leg")``: its legs)."""
+        return sum(m.type == type_name for m in self.modules)
+
     def is_symmetric(self) -> bool:
         """Bilaterally symmetric: the same types on mirrored ports."""
         return _signature(self) == _signature(self.mirror())

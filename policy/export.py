@@ -4,7 +4,7 @@
         --designs all --workers 1 --report runs/runs48G9/final_mirror
 
     python -m policy.export --policy runs/search/round5h --out robotd/assets/policy --heading-hold 4 \
-        --heading-turn-cap 0.85
+        --heading-turn-cap 0.85 --heading-turn-cap-min-legs 4 --mirror-average-asymmetric
 
 Copies the weights, sets the manifest's ``inference`` settings (read by
 ``policy.runtime.PolicyRunner``: ``mirror_average`` averages each action with
@@ -37,13 +37,16 @@ from policy.torch_setup import configure_torch
 
 def export(src: Path, out: Path, mirror_average: bool | str, designs: str = "all", workers: int = 0,
            report: Path | None = None, progress: bool = True, heading_hold: float = 0.0,
-           heading_turn_cap: float | None = None) -> dict[str, float]:
+           heading_turn_cap: float | None = None, heading_turn_cap_min_legs: int = 0) -> dict[str, float]:
     """Write ``src`` to ``out`` with the inference settings and its evaluation; the set means."""
     net, manifest = load_checkpoint(src, kind="policy")
     inference = {**manifest.get("inference", {}), "mirror_average": mirror_average, "heading_hold": heading_hold}
     inference.pop("heading_turn_cap", None)
+    inference.pop("heading_turn_cap_min_legs", None)
     if heading_turn_cap is not None:
         inference["heading_turn_cap"] = heading_turn_cap
+    if heading_turn_cap_min_legs:
+        inference["heading_turn_cap_min_legs"] = heading_turn_cap_min_legs
     manifest["inference"] = inference
     PolicyRunner(net, manifest)  # refuses bad settings before any simulation
     settings = EvalSettings(sim=sim_of_manifest(manifest))  # the world the policy was trained in
@@ -86,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--heading-turn-cap", type=float, default=None, metavar="RAD_S",
                     help="set inference.heading_turn_cap: the heading hold never asks for a turn faster than "
                          "max(|goal yaw rate|, this) (default: no cap below the goal limit)")
+    ap.add_argument("--heading-turn-cap-min-legs", type=int, default=0, metavar="N",
+                    help="set inference.heading_turn_cap_min_legs: the turn cap applies on designs with N or more "
+                         "legs only (default 0: on every design)")
     ap.add_argument("--designs", default="all", help="designs to evaluate (default all)")
     ap.add_argument("--workers", type=int, default=0, help="evaluation processes (default: all cores)")
     ap.add_argument("--report", type=Path, default=None, help="also write eval.csv/.md/.png here")
@@ -96,9 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     mirror = ASYMMETRIC if args.mirror_average_asymmetric else args.mirror_average
     configure_torch(1)
     means = export(args.policy, args.out, mirror, args.designs, args.workers, args.report,
-                   not args.quiet, args.heading_hold, args.heading_turn_cap)
+                   not args.quiet, args.heading_hold, args.heading_turn_cap, args.heading_turn_cap_min_legs)
     print(json.dumps({"out": str(args.out), "mirror_average": mirror,
-                      "heading_hold": args.heading_hold, "heading_turn_cap": args.heading_turn_cap, **means}))
+                      "heading_hold": args.heading_hold, "heading_turn_cap": args.heading_turn_cap,
+                      "heading_turn_cap_min_legs": args.heading_turn_cap_min_legs, **means}))
     return 0
 
 

@@ -344,7 +344,18 @@ class PolicyRunner:
             raise CheckpointError(f"manifest 'inference.heading_turn_cap' must be a yaw rate >= 0 [rad/s] "
                                   f"(absent: none), got {cap!r}")
         self.heading_turn_cap = None if cap is None else float(cap)
-        """The heading hold's turn cap [rad/s] (:attr:`policy.heading.HeadingHold.turn_cap`; None: none)."""
+        """The heading hold's turn cap [rad/s] (:attr:`policy.heading.HeadingHold.turn_cap`; None: none), on the
+        designs :meth:`turn_cap_for` says."""
+        min_legs = inference.get("heading_turn_cap_min_legs", 0)
+        if isinstance(min_legs, bool) or not isinstance(min_legs, int) or min_legs < 0:
+            raise CheckpointError(f"manifest 'inference.heading_turn_cap_min_legs' must be a whole number >= 0 "
+                                  f"(absent: 0, the cap on every design), got {min_legs!r}")
+        if min_legs and cap is None:
+            raise CheckpointError("manifest 'inference.heading_turn_cap_min_legs' is set but there is no "
+                                  "'inference.heading_turn_cap' for it to limit")
+        self.heading_turn_cap_min_legs = min_legs
+        """The turn cap applies on designs with at least this many legs (0: on every design). Legs stall when
+        asked for turns near the yaw-rate limit, wheels do not (docs/policy_report.md, "Heading hold")."""
         self.dt = float(manifest.get("dt", 1.0 / 12.0))
         self.goal_limits: dict[str, float] = dict(manifest.get("goal_limits", {}))
         self.design = design
@@ -379,12 +390,25 @@ class PolicyRunner:
         return GoalLimits(max_speed=float(g.get("max_speed", 0.314)), max_yaw_rate=float(g.get("max_yaw_rate", 1.1)),
                           dt=self.dt)
 
+    def turn_cap_for(self, design: Design) -> float | None:
+        """The heading hold's turn cap on ``design`` [rad/s]: :attr:`heading_turn_cap` where the design has at
+        least :attr:`heading_turn_cap_min_legs` legs (modules of type ``leg``), else None (no cap)."""
+        if self.heading_turn_cap is None or design.count("leg") < self.heading_turn_cap_min_legs:
+            return None
+        return self.heading_turn_cap
+
     def new_heading_hold(self) -> HeadingHold | None:
-        """A fresh heading hold for one controller of this policy (None when :attr:`heading_hold` is 0)."""
+        """A fresh heading hold for one controller of this policy on its design (None when :attr:`heading_hold`
+        is 0). The turn cap is :meth:`turn_cap_for` the bound design; a runner without a design gets the cap
+        only if it applies on every design."""
         if self.heading_hold == 0.0:
             return None
         limits = self.limits
-        return HeadingHold(self.heading_hold, limits.max_yaw_rate, limits.max_speed, turn_cap=self.heading_turn_cap)
+        if self.design is not None:
+            cap = self.turn_cap_for(self.design)
+        else:
+            cap = self.heading_turn_cap if self.heading_turn_cap_min_legs == 0 else None
+        return HeadingHold(self.heading_hold, limits.max_yaw_rate, limits.max_speed, turn_cap=cap)
 
     def _bind(self, design: Design) -> None:
         check_design(self.manifest, design)

@@ -85,9 +85,25 @@ class ControlSettings:
         """The heading-hold gain in force with ``policy``: this setting, else the checkpoint's (0: off)."""
         return float(self.heading_hold if self.heading_hold is not None else getattr(policy, "heading_hold", 0.0))
 
-    def heading_turn_cap_in_force(self, policy: PolicySource) -> float | None:
-        """The heading hold's turn cap with ``policy``: this setting, else the checkpoint's (None: none)."""
-        return self.heading_turn_cap if self.heading_turn_cap is not None else getattr(policy, "heading_turn_cap", None)
+    def heading_turn_cap_in_force(self, policy: PolicySource, design: Design | None = None) -> float | None:
+        """The heading hold's turn cap with ``policy`` on ``design``: this setting (on every design), else the
+        checkpoint's on that design (``inference.heading_turn_cap``, on designs with at least
+        ``inference.heading_turn_cap_min_legs`` legs); None: none. Without a design, the checkpoint's cap
+        whatever design it applies to."""
+        if self.heading_turn_cap is not None:
+            return self.heading_turn_cap
+        per_design = getattr(policy, "heading_turn_cap_for", None)
+        if design is not None and per_design is not None:
+            return per_design(design)
+        return getattr(policy, "heading_turn_cap", None)
+
+    def heading_turn_cap_described(self, policy: PolicySource) -> str:
+        """The turn cap in force, in words, for the daemon's log ("" when none)."""
+        cap = self.heading_turn_cap_in_force(policy)
+        if cap is None:
+            return ""
+        legs = 0 if self.heading_turn_cap is not None else int(getattr(policy, "heading_turn_cap_min_legs", 0))
+        return f", turn cap {cap:g} rad/s" + (f" on designs with {legs} or more legs" if legs else "")
 
 
 @dataclass(frozen=True)
@@ -256,6 +272,9 @@ class Controller:
                 self._set_state(State.DISCOVERING, "no body present")
             return
         self._emit("design", f"design {design.label()} ({len(design.modules)} modules)", design=design.label())
+        if self.heading_hold is not None:  # the turn cap may depend on the design (its number of legs)
+            self.heading_hold.turn_cap = self.settings.heading_turn_cap_in_force(self.policy_source, design)
+            self.heading_hold.reset()
         try:
             self._policy = self._warm(self.policy_source.for_design(design), design)
         except RobotdError as exc:  # CheckpointError, or a warm-up forward that fails

@@ -105,6 +105,16 @@ class RunnerPolicySource:
         """The checkpoint's heading-hold turn cap [rad/s] (``inference.heading_turn_cap``; None: none)."""
         return self._runner.heading_turn_cap
 
+    @property
+    def heading_turn_cap_min_legs(self) -> int:
+        """The checkpoint's cap applies on designs with at least this many legs
+        (``inference.heading_turn_cap_min_legs``; 0: on every design)."""
+        return self._runner.heading_turn_cap_min_legs
+
+    def heading_turn_cap_for(self, design: Design) -> float | None:
+        """The checkpoint's turn cap on ``design`` [rad/s] (None: none; :meth:`PolicyRunner.turn_cap_for`)."""
+        return self._runner.turn_cap_for(design)
+
     def for_design(self, design: Design) -> DesignPolicy:
         return self._runner.for_design(design).act
 

@@ -63,6 +63,9 @@ def test_name_round_trip_and_json() -> None:
         assert Design.from_json(d.to_json()).name == name
     car = Design.from_name("wnwwnw")
     assert len(car.modules) == 5 and car.num_joints == 8
+    assert (car.count("wheel"), car.count("leg"), car.count("body")) == (4, 0, 1)
+    for name in all_designs():
+        assert Design.from_name(name).count("leg") == name.count("l")
     assert car.joint_names()[:2] == ["p1.steer", "p1.drive"]
 
 

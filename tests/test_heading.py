@@ -118,6 +118,29 @@ def test_a_checkpoint_sets_the_gain_an_override_replaces_it_and_a_bad_one_is_ref
             PolicyRunner(net, {**manifest, "inference": {"heading_hold": 4.0, "heading_turn_cap": bad}})
 
 
+def test_a_turn_cap_limited_to_designs_with_enough_legs(policy_ckpt: tuple[Any, dict[str, Any]]) -> None:
+    """inference.heading_turn_cap_min_legs: the cap holds on designs with that many legs or more, not on others;
+    it needs a cap to limit, and a bad count is refused by name."""
+    from policy.runtime import PolicyRunner
+
+    net, manifest = policy_ckpt
+    inference = {"heading_hold": 4.0, "heading_turn_cap": 0.85, "heading_turn_cap_min_legs": 4}
+    runner = PolicyRunner(net, {**manifest, "inference": inference})
+    caps = {name: runner.turn_cap_for(Design.from_name(name)) for name in ("llllll", "lnllnl", "lnwwnl", "wnwwnw")}
+    assert caps == {"llllll": 0.85, "lnllnl": 0.85, "lnwwnl": None, "wnwwnw": None}
+    for name, cap in caps.items():
+        hold = runner.for_design(Design.from_name(name)).new_heading_hold()
+        assert hold is not None and hold.turn_cap == cap, name
+    assert runner.new_heading_hold().turn_cap is None, "unbound: no design to count legs on"  # type: ignore[union-attr]
+    everywhere = PolicyRunner(net, {**manifest, "inference": {"heading_hold": 4.0, "heading_turn_cap": 0.85}})
+    assert everywhere.heading_turn_cap_min_legs == 0 and everywhere.turn_cap_for(Design.from_name("wnwwnw")) == 0.85
+    for bad in (-1, 2.5, "4", True):
+        with pytest.raises(CheckpointError, match="heading_turn_cap_min_legs"):
+            PolicyRunner(net, {**manifest, "inference": {**inference, "heading_turn_cap_min_legs": bad}})
+    with pytest.raises(CheckpointError, match="no 'inference.heading_turn_cap'"):
+        PolicyRunner(net, {**manifest, "inference": {"heading_hold": 4.0, "heading_turn_cap_min_legs": 4}})
+
+
 def test_export_with_a_heading_hold_stores_both_evaluations(tmp_path: Path) -> None:
     """policy.export --heading-hold K: the manifest's evaluation is the policy with the hold (as it will run),
     and evaluation_policy_alone is the paper's figure, the policy alone."""
@@ -139,6 +162,15 @@ def test_export_with_a_heading_hold_stores_both_evaluations(tmp_path: Path) -> N
     assert manifest["evaluation_policy_alone"]["means"]["train"] == pytest.approx(alone.mean, abs=1e-9)
     assert held.mean != pytest.approx(alone.mean, abs=1e-6)
     assert manifest["evaluation_policy_alone"]["command"].endswith("--heading-hold 0")
+    legs = tmp_path / "legs"
+    assert main(["--policy", str(out), "--out", str(legs), "--heading-hold", "2", "--heading-turn-cap", "0.85",
+                 "--heading-turn-cap-min-legs", "4", "--designs", "lnwwnl", "--workers", "1", "--quiet"]) == 0
+    assert read_manifest(legs, kind="policy")["inference"]["heading_turn_cap_min_legs"] == 4
+    plain = tmp_path / "plain"
+    assert main(["--policy", str(legs), "--out", str(plain), "--heading-hold", "2", "--designs", "lnwwnl",
+                 "--workers", "1", "--quiet"]) == 0
+    assert "heading_turn_cap_min_legs" not in read_manifest(plain, kind="policy")["inference"], \
+        "an export without a cap drops the condition of the source's"
 
 
 def _root_goal_yaw(policy: RecordingPolicy) -> list[float]:
@@ -188,6 +220,30 @@ def test_the_daemon_takes_the_turn_cap_from_the_checkpoint_unless_the_config_set
     capped = Controller(FakeBackend(), RecordingPolicy(), ControlSettings(heading_hold=4.0, heading_turn_cap=0.85),
                         clock=lambda: 0.0)
     assert capped.heading_hold is not None and capped.heading_hold.turn_cap == 0.85, "a cap the checkpoint has not"
+
+
+def test_the_daemon_sets_the_turn_cap_for_each_design_it_discovers(
+        policy_ckpt: tuple[Any, dict[str, Any]]) -> None:
+    """A checkpoint whose cap holds on designs with four or more legs: the daemon's hold has it on the hexapod,
+    not on the car it is replugged into, and back on the hexapod; a cap in the config holds on every design."""
+    from policy.runtime import PolicyRunner
+    from robotd.policy_source import RunnerPolicySource
+
+    net, manifest = policy_ckpt
+    inference = {"heading_hold": 4.0, "heading_turn_cap": 0.85, "heading_turn_cap_min_legs": 4}
+    source = RunnerPolicySource(PolicyRunner(net, {**manifest, "inference": inference}), "test policy")
+    ctl = Controller(FakeBackend(), source, clock=lambda: 0.0)
+    seen = []
+    for name in ("llllll", "wnwwnw", "lnllnl"):
+        ctl.set_design(Design.from_name(name))
+        assert ctl.heading_hold is not None
+        seen.append(ctl.heading_hold.turn_cap)
+    assert seen == [0.85, None, 0.85]
+    assert ControlSettings().heading_turn_cap_described(source) == ", turn cap 0.85 rad/s on designs with 4 or more legs"
+    mine = Controller(FakeBackend(), source, ControlSettings(heading_turn_cap=0.6), clock=lambda: 0.0)
+    mine.set_design(Design.from_name("wnwwnw"))
+    assert mine.heading_hold is not None and mine.heading_hold.turn_cap == 0.6
+    assert ControlSettings(heading_turn_cap=0.6).heading_turn_cap_described(source) == ", turn cap 0.6 rad/s"
 
 
 def test_control_settings_refuse_a_bad_gain() -> None:

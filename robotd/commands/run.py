@@ -74,8 +74,7 @@ def run(args: argparse.Namespace) -> int:
         timer.daemon = True
         timer.start()
     hold = config.daemon.control.heading_hold_gain(policy)
-    cap = config.daemon.control.heading_turn_cap_in_force(policy)
-    held = (f"{hold:g} /s" + (f", turn cap {cap:g} rad/s" if cap is not None else "")) if hold else "off"
+    held = f"{hold:g} /s" + config.daemon.control.heading_turn_cap_described(policy) if hold else "off"
     logging.getLogger("robotd").warning(
         "robotd run: robot %r, backend %s, %s, heading hold %s, listening on %s",
         config.daemon.robot, config.backend.name, policy.description, held,
