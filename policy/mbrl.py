@@ -89,19 +89,21 @@ class CheckpointPolicy:
     """A picklable controller factory: the policy checkpoint at ``path`` through PolicyRunner."""
 
     def __init__(self, path: str | Path, mirror_average: bool | str | None = None,
-                 heading_hold: float | None = None) -> None:
+                 heading_hold: float | None = None, inference: dict[str, Any] | None = None) -> None:
         self.path = str(path)
         self.mirror_average = mirror_average
         """None: the checkpoint's own inference setting."""
         self.heading_hold = heading_hold
         """Heading-hold gain [1/s] (0: the policy alone); None: the checkpoint's own inference setting."""
+        self.inference = dict(inference or {})
+        """Other inference settings over the checkpoint's (:class:`policy.runtime.PolicyRunner`; None removes)."""
 
     def __call__(self, design: Design) -> Any:
         from policy.evaluate import runner_controller
         from policy.runtime import PolicyRunner
 
         return runner_controller(PolicyRunner.from_checkpoint(self.path, design, self.mirror_average,
-                                                              self.heading_hold))
+                                                              self.heading_hold, inference=self.inference))
 
 
 class Loop:

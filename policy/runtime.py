@@ -311,15 +311,18 @@ class PolicyRunner:
     """
 
     def __init__(self, net: nn.Module, manifest: Mapping[str, Any], design: Design | None = None,
-                 mirror_average: bool | str | None = None, heading_hold: float | None = None) -> None:
+                 mirror_average: bool | str | None = None, heading_hold: float | None = None, *,
+                 inference: Mapping[str, Any] | None = None) -> None:
         if manifest.get("kind") != "policy":
             raise ValueError(f"PolicyRunner needs a policy checkpoint, not a {manifest.get('kind')!r} one")
         self.net = net.eval()
         self.manifest = dict(manifest)
         overrides = {k: v for k, v in (("mirror_average", mirror_average), ("heading_hold", heading_hold))
                      if v is not None}
+        overrides.update(inference or {})  # any inference setting; None removes the checkpoint's
         if overrides:
-            self.manifest["inference"] = {**self.manifest.get("inference", {}), **overrides}
+            merged = {**self.manifest.get("inference", {}), **overrides}
+            self.manifest["inference"] = {k: v for k, v in merged.items() if v is not None}
         inference = self.manifest.get("inference", {})
         if not isinstance(inference, Mapping) or not (
                 isinstance(setting := inference.get("mirror_average", False), bool) or setting == ASYMMETRIC):
@@ -367,13 +370,15 @@ class PolicyRunner:
     @classmethod
     def from_checkpoint(cls, source: str | Path | tuple[nn.Module, Mapping[str, Any]],
                         design: Design | None = None, mirror_average: bool | str | None = None,
-                        heading_hold: float | None = None) -> PolicyRunner:
-        """From a checkpoint directory or an already loaded ``(module, manifest)``."""
+                        heading_hold: float | None = None, *,
+                        inference: Mapping[str, Any] | None = None) -> PolicyRunner:
+        """From a checkpoint directory or an already loaded ``(module, manifest)``; ``inference`` overrides
+        any of the manifest's inference settings (a value of None removes the setting)."""
         if isinstance(source, tuple):
             net, manifest = source
         else:
             net, manifest = load_checkpoint(source, kind="policy")
-        return cls(net, manifest, design, mirror_average, heading_hold)
+        return cls(net, manifest, design, mirror_average, heading_hold, inference=inference)
 
     def averages(self, design: Design) -> bool:
         """Whether :meth:`act` mirror-averages on ``design`` (:attr:`mirror_average`)."""

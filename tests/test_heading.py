@@ -141,6 +141,53 @@ def test_a_turn_cap_limited_to_designs_with_enough_legs(policy_ckpt: tuple[Any, 
         PolicyRunner(net, {**manifest, "inference": {"heading_hold": 4.0, "heading_turn_cap_min_legs": 4}})
 
 
+def test_inference_overrides_set_and_remove_the_turn_cap(policy_ckpt: tuple[Any, dict[str, Any]]) -> None:
+    from policy.runtime import PolicyRunner
+
+    net, manifest = policy_ckpt
+    capped = {**manifest, "inference": {"heading_hold": 4.0, "heading_turn_cap": 0.85, "heading_turn_cap_min_legs": 4}}
+    hexapod, car = Design.from_name("llllll"), Design.from_name("wnwwnw")
+    off = PolicyRunner(net, capped, inference={"heading_turn_cap": None, "heading_turn_cap_min_legs": None})
+    assert off.turn_cap_for(hexapod) is None and "heading_turn_cap" not in off.manifest["inference"]
+    everywhere = PolicyRunner(net, capped, inference={"heading_turn_cap_min_legs": None})
+    assert everywhere.turn_cap_for(car) == 0.85
+    tighter = PolicyRunner(net, capped, inference={"heading_turn_cap": 0.6})
+    assert (tighter.turn_cap_for(hexapod), tighter.turn_cap_for(car)) == (0.6, None)
+    assert tighter.for_design(hexapod).new_heading_hold().turn_cap == 0.6, "a bound runner keeps them"  # type: ignore[union-attr]
+    with pytest.raises(CheckpointError, match="no 'inference.heading_turn_cap'"):
+        PolicyRunner(net, capped, inference={"heading_turn_cap": None})
+
+
+@pytest.mark.slow
+def test_eval_turn_cap_options_hold_on_the_designs_they_say(tmp_path: Path) -> None:
+    """robotd eval's turn-cap options reach the runs: a cap on designs with four or more legs leaves the car
+    exactly as without a cap, and changes the hexapod; bad options are refused before any simulation."""
+    import subprocess
+    import sys
+
+    from policy.checkpoint import fresh_policy_checkpoint
+    from policy.evaluate import EvalSettings, evaluate_designs
+    from policy.gnn import GNNConfig
+    from policy.mbrl import CheckpointPolicy
+
+    src = fresh_policy_checkpoint(tmp_path / "p", config=GNNConfig(internal=16, message=8, lstm_hidden=8, hidden=32))
+    settings = EvalSettings(windows=2)
+
+    def per_goal(name: str, **inference: Any) -> tuple[float, ...]:
+        return evaluate_designs([name], CheckpointPolicy(src, heading_hold=4.0, inference=inference), settings, 1,
+                                False)[0].per_goal
+
+    legs4 = {"heading_turn_cap": 0.0, "heading_turn_cap_min_legs": 4}
+    assert per_goal("wnwwnw", **legs4) == per_goal("wnwwnw"), "no cap on a design without legs"
+    assert per_goal("llllll", **legs4) != per_goal("llllll"), "the cap on the hexapod"
+    for extra, message in ((["--heading-turn-cap", "-1"], "--heading-turn-cap must be a yaw rate >= 0"),
+                           (["--no-heading-turn-cap", "--heading-turn-cap-min-legs", "2"], "not with --no-heading"),
+                           (["--heading-turn-cap-min-legs", "4"], "there is no 'inference.heading_turn_cap'")):
+        proc = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(src), *extra],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and message in proc.stderr, (extra, proc.stderr)
+
+
 def test_export_with_a_heading_hold_stores_both_evaluations(tmp_path: Path) -> None:
     """policy.export --heading-hold K: the manifest's evaluation is the policy with the hold (as it will run),
     and evaluation_policy_alone is the paper's figure, the policy alone."""

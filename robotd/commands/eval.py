@@ -10,6 +10,7 @@
     robotd eval --policy runs/a/policy --designs train --goals validation --goal-count 24 --json
     robotd eval --policy robotd/assets/policy --designs all --gain-jitter 0.25 --seed 0
     robotd eval --policy robotd/assets/policy --designs transfer --heading-hold 0
+    robotd eval --policy robotd/assets/policy --designs all --heading-turn-cap-min-legs 0
 
 Each design runs the six test goals (+x, +y, +yaw, -x, -y, -yaw at 75% of
 the checkpoint's goal limits) from rest, ``--windows`` 10-step windows each
@@ -22,7 +23,9 @@ vs transfer designs to ``--out``, prints the markdown table (or, with
 ``--no-mirror-average`` override the checkpoint's inference setting, as
 ``--heading-hold K`` does its heading hold (``policy.heading``: the goal's
 yaw rate corrected by the integrated gyro error; the shipped policy runs
-with one, ``--heading-hold 0`` scores the policy alone, as the paper does).
+with one, ``--heading-hold 0`` scores the policy alone, as the paper does),
+and ``--heading-turn-cap C`` / ``--no-heading-turn-cap`` /
+``--heading-turn-cap-min-legs N`` its turn cap and the designs it holds on.
 The runs simulate the world the policy was trained in (its manifest's
 ``train_config.sim``: soft contacts of 30000 N/m for the shipped policy);
 ``--contact-stiffness N`` evaluates with soft ground contacts of N N/m
@@ -91,6 +94,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="heading-hold gain [1/s] around the policy (policy.heading: the goal's yaw rate corrected "
                         "by the integrated gyro error); 0: the policy alone; default: the checkpoint's "
                         "inference.heading_hold")
+    cap = p.add_mutually_exclusive_group()
+    cap.add_argument("--heading-turn-cap", type=float, default=None, metavar="RAD_S",
+                     help="the heading hold never asks for a turn faster than max(|goal yaw rate|, this) [rad/s]; "
+                          "default: the checkpoint's inference.heading_turn_cap")
+    cap.add_argument("--no-heading-turn-cap", action="store_true",
+                     help="the heading hold without a turn cap, whatever the checkpoint says")
+    p.add_argument("--heading-turn-cap-min-legs", type=int, default=None, metavar="N",
+                   help="the turn cap holds on designs with N or more legs only (0: every design); default: the "
+                        "checkpoint's inference.heading_turn_cap_min_legs")
     p.add_argument("--contact-stiffness", type=float, default=None, metavar="N_PER_M",
                    help="evaluate with soft ground contacts of this stiffness (sim_backend SimConfig."
                         "contact_stiffness; 0: PyBullet's rigid ones) instead of the world the policy was "
@@ -138,13 +150,26 @@ def _world(manifest: dict[str, Any], stiffness: float | None) -> SimConfig:
         raise ConfigError(f"--contact-stiffness: {exc}") from exc
 
 
+def _inference_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The turn-cap options as inference settings over the checkpoint's (None removes one)."""
+    out: dict[str, Any] = {}
+    if args.no_heading_turn_cap:
+        out["heading_turn_cap"] = out["heading_turn_cap_min_legs"] = None
+    elif args.heading_turn_cap is not None:
+        out["heading_turn_cap"] = args.heading_turn_cap
+    if args.heading_turn_cap_min_legs is not None:
+        out["heading_turn_cap_min_legs"] = args.heading_turn_cap_min_legs or None
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from policy import eval_report
-    from policy.checkpoint import read_manifest
+    from policy.checkpoint import CheckpointError, read_manifest
     from policy.evaluate import EvalSettings, default_workers, evaluate_designs
     from policy.goals import AXIS_SCALE, VALIDATION_GOALS
     from policy.heading import is_rate
     from policy.mbrl import CheckpointPolicy
+    from policy.runtime import PolicyRunner
     from robotd.errors import ConfigError
 
     if args.windows < 1:
@@ -156,6 +181,13 @@ def run(args: argparse.Namespace) -> int:
                           "from the same settled rest pose on the same robot and the simulation is deterministic")
     if args.heading_hold is not None and not is_rate(args.heading_hold):
         raise ConfigError(f"--heading-hold must be a gain >= 0 [1/s] (0: off), got {args.heading_hold}")
+    if args.heading_turn_cap is not None and not is_rate(args.heading_turn_cap):
+        raise ConfigError(f"--heading-turn-cap must be a yaw rate >= 0 [rad/s], got {args.heading_turn_cap}")
+    if args.heading_turn_cap_min_legs is not None and args.heading_turn_cap_min_legs < 0:
+        raise ConfigError(f"--heading-turn-cap-min-legs must be >= 0, got {args.heading_turn_cap_min_legs}")
+    if args.no_heading_turn_cap and args.heading_turn_cap_min_legs:
+        raise ConfigError("--heading-turn-cap-min-legs limits a turn cap: not with --no-heading-turn-cap")
+    inference = _inference_overrides(args)
     if args.goals != "validation" and (args.goal_count is not None or args.goal_seed is not None):
         raise ConfigError("--goal-count and --goal-seed choose validation goals: give them with --goals validation")
     if args.mirror_average_asymmetric and args.mirror_average is not None:
@@ -172,6 +204,11 @@ def run(args: argparse.Namespace) -> int:
     policies = {"policy": args.policy, **_others(args.also)}
     manifests = {label: read_manifest(path, kind="policy")  # a clear error before any simulation starts
                  for label, path in policies.items()}
+    for path in policies.values() if inference else ():  # refused before any simulation starts
+        try:
+            PolicyRunner.from_checkpoint(path, inference=inference)
+        except CheckpointError as exc:
+            raise ConfigError(f"{path} with the turn-cap options given: {exc}") from exc
     sim = _world(manifests["policy"], args.contact_stiffness)
     print(f"evaluating with {sim.describe()}"
           f"{'' if args.contact_stiffness is not None else ' (the world the policy was trained in)'}",
@@ -181,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
                             goals=args.goals, goal_count=args.goal_count or VALIDATION_GOALS,
                             goal_seed=args.goal_seed or 0, goal_scale=scale)
     workers = default_workers(args.workers)
-    results = {label: evaluate_designs(names, CheckpointPolicy(path, mirror, args.heading_hold), settings, workers,
+    results = {label: evaluate_designs(names, CheckpointPolicy(path, mirror, args.heading_hold, inference), settings, workers,
                                        not args.quiet)
                for label, path in policies.items()}
     main = results["policy"]
