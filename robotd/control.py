@@ -129,7 +129,7 @@ class TickRecord:
     feedback: Feedback | None
     command: JointCommand | None
     goal: np.ndarray
-    """(vx, vy, wz) actually given to the policy (zero when not valid)."""
+    """The operator's goal (vx, vy, wz) the policy ran on this tick (zero when not valid)."""
     goal_valid: bool
     work_s: float
     """Time the tick took [s], including the backend's read and write."""
@@ -137,6 +137,9 @@ class TickRecord:
     """Part of ``work_s`` spent inside the backend's read and write [s] (the plant in sim)."""
     deadline_misses: int = 0
     """Deadline misses so far."""
+    asked: np.ndarray | None = None
+    """(vx, vy, wz) the policy was asked for: the goal after the heading hold (the goal itself without one;
+    None when the policy did not run this tick)."""
 
 
 class Controller:
@@ -346,12 +349,12 @@ class Controller:
         self.ticks += 1
         goal = self._valid_goal()
         self._arming(goal)
-        feedback, command, backend_s, used = self._step(goal)
+        feedback, command, backend_s, used, asked = self._step(goal)
         work = time.perf_counter() - start
         self.timing.record(work, lateness)
         record = TickRecord(
             self.ticks, self.clock(), self.state, self.design, feedback, command,
-            used, goal is not None and self.state == State.ACTIVE, work, backend_s, self.timing.misses,
+            used, goal is not None and self.state == State.ACTIVE, work, backend_s, self.timing.misses, asked,
         )
         if self.sink is not None:
             self.sink(record)
@@ -374,39 +377,43 @@ class Controller:
         self._active_backend = True
         self._set_state(State.ACTIVE, "enabled by the operator")
 
-    def _step(self, goal: Goal | None) -> tuple[Feedback | None, JointCommand | None, float, np.ndarray]:
+    def _step(self, goal: Goal | None) -> tuple[Feedback | None, JointCommand | None, float, np.ndarray,
+                                                np.ndarray | None]:
+        """(feedback, command sent, backend time [s], goal used, goal the policy was asked for)."""
         zero_goal = np.zeros(3)
         if self.state in (State.DISCOVERING, State.SAFE_STOP) or self.design is None or not self._configured:
-            return None, None, 0.0, zero_goal
+            return None, None, 0.0, zero_goal, None
         t0 = time.perf_counter()
         try:
             feedback = self.backend.read()
         except BackendFault as exc:
             self._fault(f"feedback: {exc}")
-            return None, None, time.perf_counter() - t0, zero_goal
+            return None, None, time.perf_counter() - t0, zero_goal, None
         t_read = time.perf_counter() - t0
         if not _finite(feedback):
             self._fault("non-finite feedback (joint or IMU readings)")
-            return feedback, None, t_read, zero_goal
-        command, used = self._command(feedback, goal)
+            return feedback, None, t_read, zero_goal, None
+        command, used, asked = self._command(feedback, goal)
         if command is None:
-            return feedback, None, t_read, zero_goal
+            return feedback, None, t_read, zero_goal, None
         t1 = time.perf_counter()
         try:
             sent = self.backend.write(command)
         except BackendFault as exc:
             self._fault(f"write: {exc}")
-            return feedback, None, t_read + time.perf_counter() - t1, zero_goal
-        return feedback, sent, t_read + time.perf_counter() - t1, used
+            return feedback, None, t_read + time.perf_counter() - t1, zero_goal, None
+        return feedback, sent, t_read + time.perf_counter() - t1, used, asked
 
-    def _command(self, feedback: Feedback, goal: Goal | None) -> tuple[JointCommand | None, np.ndarray]:
-        """The command for this tick (None after a fault) and the goal velocity it used."""
+    def _command(self, feedback: Feedback, goal: Goal | None) -> tuple[JointCommand | None, np.ndarray,
+                                                                       np.ndarray | None]:
+        """The command for this tick (None after a fault), the goal velocity it used and the one the policy
+        was asked for (after the heading hold; None when the policy did not run)."""
         assert self.design is not None and self._obs is not None and self._policy is not None
         previous, self._prev = self._prev if self._prev is not None else feedback, feedback
         if self.state != State.ACTIVE or goal is None:
             if self.heading_hold is not None:
                 self.heading_hold.reset()  # driving again holds the heading the robot has then
-            return JointCommand.zeros(self._num_joints), np.zeros(3)
+            return JointCommand.zeros(self._num_joints), np.zeros(3), None
         velocity = np.array([goal.vx, goal.vy, goal.wz])
         asked = velocity
         if self.heading_hold is not None:  # from the yaw rate the policy sees (the previous tick's IMU)
@@ -416,12 +423,12 @@ class Controller:
             outputs = self._policy(inputs)
         except RobotdError as exc:
             self._fault(f"policy: {exc}")
-            return None, velocity
+            return None, velocity, None
         command = self._to_command(outputs, feedback.position)
         if command is None:
             self._fault("the policy produced non-finite outputs")
-            return None, velocity
-        return command, velocity
+            return None, velocity, None
+        return command, velocity, asked
 
     def _to_command(self, outputs: list[np.ndarray], position: np.ndarray) -> JointCommand | None:
         """Policy outputs -> joint command clamped to vmax / effort; no push past a position limit.

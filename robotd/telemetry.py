@@ -13,6 +13,9 @@ queue is full the item is dropped and counted). The worker logs to one
 ``robot/body/attitude``              roll, pitch, yaw [rad]
 ``robot/body/rate``                  wx, wy, wz body rates [rad/s]
 ``robot/velocity/goal``              commanded vx, vy, wz (yaw frame)
+``robot/velocity/asked``             vx, vy, wz the policy was asked for: the
+                                     goal after the heading hold (ticks the
+                                     policy ran)
 ``robot/velocity/achieved``          achieved vx, vy, wz (where known: sim)
 ``robot/loop/<m>``                   ``work_ms``, ``deadline_misses``,
                                      ``telemetry_drops``
@@ -163,6 +166,7 @@ class Telemetry:
     def _log_static(self) -> None:
         for path, names in (("robot/body/attitude", ["roll", "pitch", "yaw"]), ("robot/body/rate", ["wx", "wy", "wz"]),
                             ("robot/velocity/goal", ["vx", "vy", "wz"]),
+                            ("robot/velocity/asked", ["vx", "vy", "wz"]),
                             ("robot/velocity/achieved", ["vx", "vy", "wz"])):
             self.rec.log(path, rr.SeriesLines(names=names), static=True)
 
@@ -256,6 +260,8 @@ class Telemetry:
         rec.log("robot/loop/deadline_misses", rr.Scalars(r.deadline_misses))
         rec.log("robot/loop/telemetry_drops", rr.Scalars(self.drops))
         rec.log("robot/velocity/goal", rr.Scalars(r.goal))
+        if r.asked is not None:
+            rec.log("robot/velocity/asked", rr.Scalars(r.asked))
         fb = r.feedback
         if fb is None or r.design is None:
             return

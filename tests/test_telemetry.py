@@ -80,6 +80,7 @@ def test_daemon_recording_holds_the_expected_entities_and_values(
     cmd = series(rrd, "/robot/joints/wheel-p3/velocity_cmd")
     ff = series(rrd, "/robot/joints/leg-p1/torque_ff")
     goals = series(rrd, "/robot/velocity/goal")
+    asked = series(rrd, "/robot/velocity/asked")
     names = active[0].design.joint_names()  # type: ignore[union-attr]
     leg, wheel = names.index("leg-p1.base"), names.index("wheel-p3.steer")
     for r in active:
@@ -88,6 +89,7 @@ def test_daemon_recording_holds_the_expected_entities_and_values(
         np.testing.assert_allclose(cmd[r.tick], r.command.velocity[wheel:wheel + 2])
         np.testing.assert_allclose(ff[r.tick], r.command.torque[leg:leg + 3])
         np.testing.assert_allclose(goals[r.tick], [0.2, 0.0, -0.3])
+        np.testing.assert_allclose(asked[r.tick], [0.2, 0.0, -0.3])  # a fresh policy has no heading hold
     assert [v for _, v in rrd["/robot/joints/leg-p1/position"]["SeriesLines:names"]][-1] == ["base", "shoulder", "elbow"]
     states = scalars(rrd, "/robot/state")
     assert STATE_CODES[State.ACTIVE] in states.values() and STATE_CODES[State.READY] in states.values()
@@ -100,6 +102,34 @@ def test_daemon_recording_holds_the_expected_entities_and_values(
     assert any("module leg-p6 (leg) left" in t for t in texts)
     assert any("READY -> ACTIVE" in t for t in texts)
     assert any("design lnwwnn" in t for t in texts)
+
+
+def test_the_recording_shows_what_the_heading_hold_asked_the_policy_for(tmp_path: Path) -> None:
+    """A body that keeps turning left under a straight goal: the goal stays straight in the recording while
+    the yaw rate the policy is asked for goes ever further right; none is logged for ticks it did not run."""
+    from test_control import RecordingPolicy
+
+    from robotd.backends.fake import FakeBackend
+    from robotd.control import Controller, ControlSettings
+
+    path = tmp_path / "hold.rrd"
+    telemetry = Telemetry(TelemetrySettings(save=path))
+    ctl = Controller(FakeBackend(body_rate=0.3), RecordingPolicy(), ControlSettings(heading_hold=2.0),
+                     clock=lambda: 0.0, sink=telemetry.submit)
+    ctl.set_design(Design.from_name("lnwwnl"))
+    ctl.tick()
+    for _ in range(20):
+        ctl.set_goal(Goal(vx=0.1, enable=True))
+        ctl.tick()
+    telemetry.close()
+    rrd = read_rrd(path)
+    goals, asked = series(rrd, "/robot/velocity/goal"), series(rrd, "/robot/velocity/asked")
+    assert 1 in goals and 1 not in asked, "the policy did not run on the first tick (no goal yet)"
+    ticks = sorted(asked)
+    assert len(ticks) >= 18 and all(goals[t] == [0.1, 0.0, 0.0] for t in ticks)
+    yaw = [asked[t][2] for t in ticks]
+    assert all(b < a for a, b in zip(yaw[1:], yaw[2:], strict=False)) and yaw[-1] < -0.3, yaw
+    assert all(asked[t][:2] == [0.1, 0.0] for t in ticks), "the hold changes the yaw rate only"
 
 
 def test_full_queue_drops_and_counts_never_blocks(tmp_path: Path) -> None:
