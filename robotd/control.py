@@ -67,9 +67,10 @@ class ControlSettings:
     corrected by the integrated gyro error); 0: off; None: the checkpoint's ``inference.heading_hold``."""
     heading_turn_cap: float | None = None
     """The heading hold's turn cap [rad/s]: it never asks for a turn faster than max(|goal yaw rate|, this)
-    (:attr:`policy.heading.HeadingHold.turn_cap`); None: the checkpoint's ``inference.heading_turn_cap``
-    (none for the shipped policy). Legged designs that stall when asked to turn near the yaw-rate limit
-    turn better with a cap of about 0.85 rad/s (docs/policy_report.md, "Heading hold")."""
+    (:attr:`policy.heading.HeadingHold.turn_cap`), on every design; None: the checkpoint's
+    ``inference.heading_turn_cap`` on the designs it holds on (the shipped policy: 0.85 rad/s on designs with
+    four or more legs, which stall when asked to turn near the yaw-rate limit; docs/policy_report.md, "The turn
+    cap on designs with four or more legs")."""
 
     def __post_init__(self) -> None:
         if self.goal_timeout <= 0:
