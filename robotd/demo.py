@@ -291,6 +291,8 @@ def _drive(daemon: Daemon, modules: EmulatedModules, goals: ScriptedGoals | Exte
         if s.realtime:
             deadline += period
             daemon.service(deadline)
+        elif daemon.telemetry is not None:
+            daemon.telemetry.catch_up()  # lock-step: the simulator waits, so the recording loses nothing
     return log_
 
 

@@ -196,6 +196,25 @@ class Telemetry:
             self._quiet_from = quiet_from
             self._turn.notify()
 
+    def catch_up(self, timeout: float = 1.0) -> bool:
+        """Between the ticks of a lock-step loop: wait until the worker holds at most a quarter of its queue.
+
+        A lock-step loop (a simulation that waits for the daemon, as ``robotd demo`` runs without
+        ``--realtime``) has no gaps between ticks for the worker to log in, so without this it falls
+        behind and drops once the queue is full. Waiting here costs such a loop wall time only, never
+        a deadline; a paced loop (a robot) must not call it. Returns whether it caught up within
+        ``timeout`` [s] (False also when the worker has stopped).
+        """
+        if self._in_tick:
+            raise RuntimeError("Telemetry.catch_up is for the gaps between ticks, not inside one")
+        end = time.monotonic() + timeout
+        backlog = self.settings.queue_size // 4
+        while self._queue.qsize() > backlog:
+            if time.monotonic() >= end or not self._thread.is_alive():
+                return False
+            time.sleep(0.0005)
+        return True
+
     @property
     def in_tick(self) -> bool:
         """Whether the loop said a tick is running."""

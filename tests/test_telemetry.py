@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from rerun.chunk import RrdReader
 from test_discovery import endpoint, label, make_daemon, modules_for, policy, serve_until  # noqa: F401
 
@@ -206,6 +207,29 @@ def test_worker_far_behind_logs_during_a_tick_rather_than_drop(tmp_path: Path) -
     telemetry.tick_finished()
     telemetry.close()
     assert telemetry.logged == 5 and telemetry.drops == 0
+
+
+def test_lock_step_loop_waits_for_the_worker_between_ticks_and_loses_nothing(tmp_path: Path) -> None:
+    telemetry = Telemetry(TelemetrySettings(save=tmp_path / "lockstep.rrd", queue_size=8))
+    for tick in range(50):  # ticks of 4 items, back to back: more than the queue holds, twice over
+        telemetry.tick_started()
+        for i in range(4):
+            assert telemetry.submit(Event("test", f"event {4 * tick + i}"))
+        with pytest.raises(RuntimeError, match="not inside one"):
+            telemetry.catch_up()
+        telemetry.tick_finished()
+        assert telemetry.catch_up(timeout=5.0)
+        assert telemetry._queue.qsize() <= 2  # a quarter of the queue at most when it returns
+    # a paced loop's next tick is due now: the worker stands back, and catch_up says it did not catch up
+    telemetry.tick_started()
+    for i in range(4):
+        telemetry.submit(Event("test", f"paced {i}"))
+    telemetry.tick_finished(next_tick=time.monotonic())
+    assert not telemetry.catch_up(timeout=0.2)
+    telemetry.close()
+    assert telemetry.drops == 0
+    texts = [v[0] for _, v in read_rrd(tmp_path / "lockstep.rrd")["/robot/events"]["TextLog:text"]]
+    assert texts == [f"event {i}" for i in range(200)] + [f"paced {i}" for i in range(4)]
 
 
 def test_daemon_step_keeps_telemetry_and_the_collector_out_of_the_tick(
