@@ -3,7 +3,7 @@
     python -m policy.compare shipped=base.json candidate=cand.json [more=other.json ...] [--bar 0.001] [--by-legs]
 
 Each file is the output of ``robotd eval --designs ... --json`` (or an ``eval.csv`` it wrote); a file
-that holds several policies (``robotd eval --baselines``) is read as ``FILE#LABEL``. The first is the
+that holds several policies (``robotd eval --also``) is read as ``FILE#LABEL``. The first is the
 base. Every candidate must have run the same goals (names and, where the files say, velocities) on the
 same designs as the base, or it is refused by name: a paired figure over different goals means nothing.
 
@@ -100,7 +100,7 @@ def load_evaluation(spec: str) -> Evaluation:
         raise ValueError(f"{path}: not JSON ({e})") from None
     several = (isinstance(doc, dict) and "designs" not in doc and bool(doc)
                and all(isinstance(v, dict) and "designs" in v for v in doc.values()))
-    if several:  # robotd eval --baselines: one entry per policy
+    if several:  # robotd eval --also: one entry per policy
         if not key:
             raise ValueError(f"{path} holds the policies {', '.join(doc)}: name one as {file}#LABEL")
         if key not in doc:
