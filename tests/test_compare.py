@@ -92,3 +92,33 @@ def test_bad_files_are_named(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert compare.main([str(a), str(_write(tmp_path / "b.json", CAND)), "--bar", "0.001", "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["clears_bar"] is True and printed["candidate"] == "b"
+
+
+def test_real_evaluations_from_robotd_eval(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from policy.checkpoint import fresh_policy_checkpoint
+
+    ckpt = fresh_policy_checkpoint(tmp_path / "policy")
+
+    def evaluate(name: str, *extra: str) -> Path:
+        proc = subprocess.run([sys.executable, "-m", "robotd.cli", "eval", "--policy", str(ckpt), "--designs",
+                               "wnwwnw,lnllnl", "--windows", "1", "--workers", "1", "--out", str(tmp_path / name),
+                               "--quiet", "--json", "--goals", "validation", "--goal-count", "2", *extra],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        (tmp_path / f"{name}.json").write_text(proc.stdout)
+        return tmp_path / f"{name}.json"
+
+    alone = compare.load_evaluation(str(evaluate("alone", "--goal-seed", "7", "--heading-hold", "0")))
+    held = compare.load_evaluation(str(evaluate("held", "--goal-seed", "7", "--heading-hold", "2")))
+    out = compare.compare(alone, held, legs=True)
+    assert out["designs"] == {"wnwwnw": {"base": alone.means["wnwwnw"], "candidate": held.means["wnwwnw"]}}
+    assert out["sets"]["train"]["designs"] == 2 and "transfer" not in out["sets"]
+    assert out["sets"]["train"]["diff"] == pytest.approx(np.mean([held.means[n] - alone.means[n]
+                                                                  for n in ("wnwwnw", "lnllnl")]))
+    assert sorted(out["by_legs"]) == [0, 4]
+    other = compare.load_evaluation(str(evaluate("other", "--goal-seed", "8", "--heading-hold", "0")))
+    with pytest.raises(ValueError, match="share goal names but not their velocities"):
+        compare.compare(alone, other)
