@@ -107,7 +107,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluate with soft ground contacts of this stiffness (sim_backend SimConfig."
                         "contact_stiffness; 0: PyBullet's rigid ones) instead of the world the policy was "
                         "trained in (its manifest's train_config.sim)")
-    p.add_argument("--json", action="store_true", help="print per-design values and set means as JSON")
+    p.add_argument("--json", action="store_true", help="print per-design values and set means as JSON (python -m "
+                                                       "policy.compare pairs two such files design by design)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
